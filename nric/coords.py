@@ -1,0 +1,232 @@
+"""The NRIC map ``V -> z = [lengths, dihedrals]`` and its closed-form derivatives.
+
+For edge ``e = (i, j)`` (``i < j``) with face 0 ``(i, j, k)`` and face 1 ``(j, i, l)`` (see
+:mod:`nric.topology`), with ``d = x_j - x_i`` and the unnormalised face normals
+``N_k = d x (x_k - x_i)``, ``N_l = (x_l - x_j) x d``:
+
+* ``lengths[e] = |d|``
+* ``dihedrals[e] = atan2(((N_k x N_l) . d) / |d|, N_k . N_l)``: the signed bending angle, 0 for a flat
+  hinge, positive at convex edges of an outward-oriented surface, in ``(-pi, pi]``. ``atan2`` keeps full
+  relative accuracy near flat and near folded hinges, where ``acos`` loses half the digits.
+* boundary edges have ``dihedrals[e] = 0``.
+
+References
+----------
+Sassen, Heeren, Hildebrandt, Rumpf. Geometric optimization using nonlinear rotation-invariant coordinates.
+CAGD 77 (2020) 101829, Sec. 3.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from .topology import Topology
+
+__all__ = ["to_nric", "nric_map", "nric_jacobian", "edge_lengths", "dihedral_angles", "split_z"]
+
+
+# --------------------------------------------------------------------------- index cache
+def _indices(topo: Topology, device) -> dict:
+    """Index tensors of the hinges on ``device``, built once per topology and device."""
+    key = ("coords_idx", str(device))
+    cache = topo._cache
+    if key not in cache:
+        ie = topo.interior_edges
+        t = lambda a: torch.tensor(np.asarray(a), dtype=torch.long, device=device)  # noqa: E731
+        cache[key] = {
+            "ei": t(topo.edges[:, 0]),
+            "ej": t(topo.edges[:, 1]),
+            "interior": t(ie),
+            "hi": t(topo.edges[ie, 0]),
+            "hj": t(topo.edges[ie, 1]),
+            "hk": t(topo.edge_opposite[ie, 0]),
+            "hl": t(topo.edge_opposite[ie, 1]),
+        }
+    return cache[key]
+
+
+def split_z(z, n_edges: int):
+    """Return ``(lengths, dihedrals)`` views of ``z`` with shape ``(..., 2 * n_edges)``."""
+    if z.shape[-1] != 2 * n_edges:
+        raise ValueError(f"z: expected last dimension 2 * n_edges = {2 * n_edges}, got {z.shape[-1]}")
+    return z[..., :n_edges], z[..., n_edges:]
+
+
+# --------------------------------------------------------------------------- closed-form pieces
+def _hinge_geometry(V: torch.Tensor, idx: dict):
+    xi, xj = V[..., idx["hi"], :], V[..., idx["hj"], :]
+    xk, xl = V[..., idx["hk"], :], V[..., idx["hl"], :]
+    d = xj - xi
+    Nk = torch.linalg.cross(d, xk - xi)
+    Nl = torch.linalg.cross(xl - xj, d)
+    return xi, xj, xk, xl, d, Nk, Nl
+
+
+def _dihedral_values(d, Nk, Nl):
+    dn = torch.linalg.vector_norm(d, dim=-1)
+    s = (torch.linalg.cross(Nk, Nl) * d).sum(-1) / dn
+    c = (Nk * Nl).sum(-1)
+    return torch.atan2(s, c)
+
+
+def _nric_gradients(V: torch.Tensor, topo: Topology):
+    """Closed-form first derivatives of every NRIC entry, as differentiable torch expressions of ``V``.
+
+    Returns
+    -------
+    dl : (..., n_edges, 3) tensor
+        ``d lengths[e] / d x_j``; the derivative with respect to ``x_i`` is ``-dl``.
+    dtheta : (..., n_interior_edges, 4, 3) tensor
+        ``d dihedrals[e] / d (x_i, x_j, x_k, x_l)`` for the interior edges.
+    """
+    idx = _indices(topo, V.device)
+    d_all = V[..., idx["ej"], :] - V[..., idx["ei"], :]
+    dl = d_all / torch.linalg.vector_norm(d_all, dim=-1, keepdim=True)
+
+    xi, xj, xk, xl, d, Nk, Nl = _hinge_geometry(V, idx)
+    dd = (d * d).sum(-1, keepdim=True)
+    dn = torch.sqrt(dd)
+    gk = -dn * Nk / (Nk * Nk).sum(-1, keepdim=True)
+    gl = -dn * Nl / (Nl * Nl).sum(-1, keepdim=True)
+    gi = ((xk - xj) * d).sum(-1, keepdim=True) / dd * gk + ((xl - xj) * d).sum(-1, keepdim=True) / dd * gl
+    gj = ((xi - xk) * d).sum(-1, keepdim=True) / dd * gk + ((xi - xl) * d).sum(-1, keepdim=True) / dd * gl
+    return dl, torch.stack([gi, gj, gk, gl], dim=-2)
+
+
+def _forward(V: torch.Tensor, topo: Topology) -> torch.Tensor:
+    idx = _indices(topo, V.device)
+    d_all = V[..., idx["ej"], :] - V[..., idx["ei"], :]
+    lengths = torch.linalg.vector_norm(d_all, dim=-1)
+    _, _, _, _, d, Nk, Nl = _hinge_geometry(V, idx)
+    dihedrals = V.new_zeros(lengths.shape)
+    dihedrals[..., idx["interior"]] = _dihedral_values(d, Nk, Nl)
+    return torch.cat([lengths, dihedrals], dim=-1)
+
+
+class _NRICMap(torch.autograd.Function):
+    """``V -> z`` with a closed-form backward built from differentiable ops (so double backward works)."""
+
+    @staticmethod
+    def forward(V, topo):
+        return _forward(V, topo)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        V, topo = inputs
+        ctx.save_for_backward(V)
+        ctx.topo = topo
+
+    @staticmethod
+    def backward(ctx, grad_z):
+        (V,) = ctx.saved_tensors
+        topo = ctx.topo
+        return _vjp(V, grad_z, topo), None
+
+
+def _vjp(V: torch.Tensor, grad_z: torch.Tensor, topo: Topology) -> torch.Tensor:
+    idx = _indices(topo, V.device)
+    n_edges = topo.n_edges
+    dl, dtheta = _nric_gradients(V, topo)
+    g_len = grad_z[..., :n_edges, None] * dl
+    g_th = grad_z[..., n_edges:][..., idx["interior"], None, None] * dtheta
+    out = torch.zeros_like(V)
+    out = out.index_add(-2, idx["ej"], g_len).index_add(-2, idx["ei"], -g_len)
+    for slot, name in enumerate(("hi", "hj", "hk", "hl")):
+        out = out.index_add(-2, idx[name], g_th[..., slot, :])
+    return out
+
+
+# --------------------------------------------------------------------------- public API
+def nric_map(V: torch.Tensor, topo: Topology) -> torch.Tensor:
+    """Differentiable NRIC map on torch tensors.
+
+    Parameters
+    ----------
+    V : (..., n_vertices, 3) float tensor
+        Vertex positions; any leading batch dimensions, any device, float64 or float32.
+    topo : Topology
+
+    Returns
+    -------
+    z : (..., 2 * n_edges) tensor
+        ``[lengths, dihedrals]`` in the edge order of ``topo``, same dtype and device as ``V``.
+    """
+    _check_positions(V, topo)
+    return _NRICMap.apply(V, topo)
+
+
+def to_nric(V, topo: Topology):
+    """NRIC of positions ``V``: numpy in, numpy out; torch in, differentiable torch out.
+
+    Parameters
+    ----------
+    V : (..., n_vertices, 3) float array or tensor
+    topo : Topology
+
+    Returns
+    -------
+    z : (..., 2 * n_edges) float array or tensor, ``[lengths, dihedrals]``.
+    """
+    if isinstance(V, torch.Tensor):
+        return nric_map(V, topo)
+    arr = np.asarray(V)
+    if not np.issubdtype(arr.dtype, np.floating):
+        arr = arr.astype(np.float64)
+    with torch.no_grad():
+        return nric_map(torch.from_numpy(np.ascontiguousarray(arr)), topo).numpy()
+
+
+def edge_lengths(V, topo: Topology):
+    """``(..., n_edges)`` edge lengths (numpy or torch, like ``V``)."""
+    z = to_nric(V, topo)
+    return z[..., : topo.n_edges]
+
+
+def dihedral_angles(V, topo: Topology):
+    """``(..., n_edges)`` signed dihedral (bending) angles, 0 on boundary edges."""
+    z = to_nric(V, topo)
+    return z[..., topo.n_edges :]
+
+
+def nric_jacobian(V, topo: Topology) -> sp.csr_matrix:
+    """Sparse Jacobian ``dz/dV`` of shape ``(2 * n_edges, 3 * n_vertices)``.
+
+    Columns are vertex-major (``3 * v + c``, matching ``V.reshape(-1)``); each length row has 6 entries and
+    each interior dihedral row 12. The values come from the same closed-form helper as the torch backward.
+    """
+    Vt = V if isinstance(V, torch.Tensor) else torch.as_tensor(np.asarray(V, dtype=np.float64))
+    Vt = Vt.detach()
+    _check_positions(Vt, topo)
+    if Vt.ndim != 2:
+        raise ValueError(f"V: nric_jacobian takes a single mesh (n_vertices, 3), got shape {tuple(Vt.shape)}")
+    with torch.no_grad():
+        dl, dtheta = _nric_gradients(Vt, topo)
+    dl = dl.cpu().numpy()
+    dtheta = dtheta.cpu().numpy()
+    E = topo.n_edges
+    ie = topo.interior_edges
+    c3 = np.arange(3)
+    i, j = topo.edges[:, 0], topo.edges[:, 1]
+    rows_l = np.repeat(np.arange(E), 6)
+    cols_l = np.concatenate([3 * i[:, None] + c3, 3 * j[:, None] + c3], axis=1).ravel()
+    vals_l = np.concatenate([-dl, dl], axis=1).ravel()
+    hv = np.stack([topo.edges[ie, 0], topo.edges[ie, 1], topo.edge_opposite[ie, 0], topo.edge_opposite[ie, 1]], 1)
+    rows_t = np.repeat(E + ie, 12)
+    cols_t = (3 * hv[:, :, None] + c3).ravel()
+    vals_t = dtheta.reshape(-1)
+    J = sp.csr_matrix(
+        (np.concatenate([vals_l, vals_t]), (np.concatenate([rows_l, rows_t]), np.concatenate([cols_l, cols_t]))),
+        shape=(2 * E, 3 * topo.n_vertices),
+    )
+    return J
+
+
+def _check_positions(V: torch.Tensor, topo: Topology) -> None:
+    if V.ndim < 2 or V.shape[-1] != 3 or V.shape[-2] != topo.n_vertices:
+        raise ValueError(
+            f"V: expected shape (..., n_vertices={topo.n_vertices}, 3), got {tuple(V.shape)}"
+        )
+    if not V.is_floating_point():
+        raise TypeError(f"V: expected a floating-point tensor, got dtype {V.dtype}")

@@ -1,0 +1,85 @@
+"""Triangle quantities from edge lengths alone (the intrinsic side of NRIC).
+
+All functions take broadcastable torch tensors of side lengths and are differentiable torch expressions.
+Invalid triangles (a triangle inequality fails) give NaN, never a silently wrong number; callers decide
+whether that is an error or ``+inf`` energy.
+
+References
+----------
+W. Kahan, Miscalculating area and angles of a needle-like triangle (2014): the sorted, bracketed forms.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = [
+    "triangle_area",
+    "heron_area",
+    "corner_angle",
+    "cos_angle",
+    "half_angle_cos_sin",
+    "area_gradient",
+    "triangle_inequality_margin",
+]
+
+
+def _sort3(a, b, c):
+    """Return ``(l1, l2, l3)`` with ``l1 >= l2 >= l3`` elementwise (differentiable: a permutation)."""
+    s = torch.stack(torch.broadcast_tensors(a, b, c), dim=-1)
+    s, _ = torch.sort(s, dim=-1, descending=True)
+    return s.unbind(-1)
+
+
+def triangle_area(a, b, c):
+    """Area by Kahan's sorted Heron formula: accurate for needles and slivers; NaN if invalid."""
+    l1, l2, l3 = _sort3(a, b, c)
+    p = (l1 + (l2 + l3)) * (l3 - (l1 - l2)) * (l3 + (l1 - l2)) * (l1 + (l2 - l3))
+    return 0.25 * torch.sqrt(p)
+
+
+def heron_area(a, b, c):
+    """Area by the unsorted Heron product (cheaper; used where the formula is written this way)."""
+    p = (a + (b + c)) * (c - (a - b)) * (c + (a - b)) * (a + (b - c))
+    return 0.25 * torch.sqrt(p)
+
+
+def corner_angle(a, b, c):
+    """Interior angle opposite side ``c`` (between sides ``a`` and ``b``) by Kahan's formula; NaN if invalid."""
+    hi = torch.maximum(a, b)
+    lo = torch.minimum(a, b)
+    mu = torch.where(c > lo, lo - (hi - c), c - (hi - lo))
+    num = ((hi - lo) + c) * mu
+    den = (hi + (lo + c)) * ((hi - c) + lo)
+    return 2.0 * torch.atan(torch.sqrt(num / den))
+
+
+def cos_angle(a, b, c):
+    """``Q(a, b, c) = (a^2 + b^2 - c^2) / (2ab)``: cosine of the angle opposite ``c``."""
+    return (a * a + b * b - c * c) / (2.0 * a * b)
+
+
+def half_angle_cos_sin(a, b, c):
+    """``(cos(gamma/2), sin(gamma/2))`` of the angle ``gamma`` opposite ``c``, without any ``acos``.
+
+    ``cos^2(gamma/2) = (a+b+c)(a+b-c)/(4ab)`` and ``sin^2(gamma/2) = (c-a+b)(c+a-b)/(4ab)``; both are
+    non-negative for valid triangles and NaN-free for degenerate ones that still satisfy the inequalities.
+    """
+    four_ab = 4.0 * a * b
+    cos_half = torch.sqrt((a + b + c) * (a + b - c) / four_ab)
+    sin_half = torch.sqrt((c - a + b) * (c + a - b) / four_ab)
+    return cos_half, sin_half
+
+
+def area_gradient(a, b, c, area=None):
+    """``(dA/da, dA/db, dA/dc)`` in closed form, ``dA/da = a (b^2 + c^2 - a^2) / (8 A)``."""
+    if area is None:
+        area = triangle_area(a, b, c)
+    a2, b2, c2 = a * a, b * b, c * c
+    inv = 1.0 / (8.0 * area)
+    return a * (b2 + c2 - a2) * inv, b * (a2 + c2 - b2) * inv, c * (a2 + b2 - c2) * inv
+
+
+def triangle_inequality_margin(a, b, c):
+    """``a + b + c - 2 max(a, b, c)``: positive exactly for non-degenerate triangles."""
+    return a + b + c - 2.0 * torch.maximum(torch.maximum(a, b), c)

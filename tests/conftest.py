@@ -1,0 +1,108 @@
+"""Shared fixtures: procedural meshes, the real meshes in ../shared/data, and one set of tolerances."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from nric import shapes
+
+# Small tensor ops on a 2-core machine are faster single-threaded (see benchmarks/bench_threads.py).
+torch.set_num_threads(1)
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = Path(os.environ.get("NRIC_SHARED_DATA", REPO.parent / "shared" / "data"))
+
+TOL = SimpleNamespace(
+    fd_rel=1e-6,  # closed form vs central finite differences, relative
+    autograd=1e-10,  # closed form vs plain torch autograd, relative
+    roundtrip_frames=1e-9,  # frames reconstruction, times bounding-box diagonal
+    roundtrip_lsq=1e-8,  # least-squares reconstruction, times bounding-box diagonal
+    integrability=1e-10,  # max |G(to_nric(V))|
+)
+
+# (folder, files) groups in correspondence within the shared data.
+SHARED_PAIRS = [
+    ("plate", "plate121_rolledA.ply", "plate121_rolledB.ply"),
+    ("plate", "plate4SD_rolledA.ply", "plate4SD_rolledB.ply"),
+    ("finger", "finger0.ply", "finger1.ply"),
+    ("sphere", "unitSphere1.ply", "unitSphere1_defX.ply"),
+    ("sphere", "defSphere0.ply", "defSphere1.ply"),
+    ("simple", "square4.ply", "square4_bent.ply"),
+    ("simple", "double_square.ply", "double_square_bent.ply"),
+]
+
+
+def shared_mesh_paths():
+    """Every mesh under ../shared/data except the deliberately mismatched pair."""
+    if not SHARED_DATA.is_dir():
+        return []
+    return sorted(p for p in SHARED_DATA.rglob("*") if p.suffix in {".ply", ".obj", ".off", ".stl"}
+                  and p.parent.name != "mismatch")
+
+
+def require_shared(path: Path) -> Path:
+    if not path.exists():
+        pytest.skip(f"shared data not available: {path}")
+    return path
+
+
+def load_shared(relpath: str):
+    """``(V, F)`` of a shared mesh, vertex order preserved."""
+    from nric.io import load_mesh
+
+    return load_mesh(require_shared(SHARED_DATA / relpath))
+
+
+def bbox_diagonal(V) -> float:
+    V = np.asarray(V)
+    return float(np.linalg.norm(V.max(0) - V.min(0)))
+
+
+def rigid_align(X, Y):
+    """Best rigid motion of ``X`` onto ``Y`` (Kabsch, no reflection); returns the moved ``X``."""
+    X, Y = np.asarray(X, float), np.asarray(Y, float)
+    cx, cy = X.mean(0), Y.mean(0)
+    U, _, Wt = np.linalg.svd((X - cx).T @ (Y - cy))
+    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Wt))])
+    return (X - cx) @ (U @ D @ Wt) + cy
+
+
+def procedural_meshes():
+    """Named generated meshes: closed, with boundary, several components, genus 1."""
+    rng = np.random.default_rng(7)
+    V_grid, F_grid = shapes.grid(6, 5)
+    V_roll = shapes.roll(V_grid, 0.3)
+    V_ico, F_ico = shapes.icosphere(2)
+    V_cyl, F_cyl = shapes.cylinder(12, 5)
+    V_tor, F_tor = shapes.torus(16, 8)
+    V_oct, F_oct = shapes.octahedron()
+    # Two components: an octahedron and a shifted, bumpy icosphere.
+    V_two = np.concatenate([V_oct, V_ico * 0.7 + 3.0])
+    F_two = np.concatenate([F_oct, F_ico + len(V_oct)])
+    noisy = lambda V, s: V + s * rng.standard_normal(V.shape)  # noqa: E731
+    return {
+        "tetrahedron": shapes.tetrahedron(),
+        "octahedron": (noisy(V_oct, 0.05), F_oct),
+        "icosphere2": (noisy(V_ico, 0.02), F_ico),
+        "rolled_grid": (noisy(V_roll, 0.01), F_grid),
+        "cylinder": (noisy(V_cyl, 0.02), F_cyl),
+        "torus": (noisy(V_tor, 0.01), F_tor),
+        "two_components": (noisy(V_two, 0.02), F_two),
+    }
+
+
+@pytest.fixture(scope="session")
+def tol():
+    return TOL
+
+
+@pytest.fixture(params=sorted(procedural_meshes()))
+def procedural_mesh(request):
+    V, F = procedural_meshes()[request.param]
+    return request.param, np.asarray(V, float), np.asarray(F, np.int64)
