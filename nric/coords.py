@@ -29,20 +29,19 @@ __all__ = ["to_nric", "nric_map", "nric_jacobian", "edge_lengths", "dihedral_ang
 
 # --------------------------------------------------------------------------- index cache
 def _indices(topo: Topology, device) -> dict:
-    """Index tensors of the hinges on ``device``, built once per topology and device."""
+    """Index tensors of the edges and hinges on ``device``, built once per topology and device."""
     key = ("coords_idx", str(device))
     cache = topo._cache
     if key not in cache:
         ie = topo.interior_edges
         t = lambda a: torch.tensor(np.asarray(a), dtype=torch.long, device=device)  # noqa: E731
+        hinge = np.stack([topo.edges[ie, 0], topo.edges[ie, 1], topo.edge_opposite[ie, 0], topo.edge_opposite[ie, 1]])
         cache[key] = {
-            "ei": t(topo.edges[:, 0]),
-            "ej": t(topo.edges[:, 1]),
+            "edge_ends": t(topo.edges.T.reshape(-1)),  # [all i, all j]
             "interior": t(ie),
-            "hi": t(topo.edges[ie, 0]),
-            "hj": t(topo.edges[ie, 1]),
-            "hk": t(topo.edge_opposite[ie, 0]),
-            "hl": t(topo.edge_opposite[ie, 1]),
+            "hinge": t(hinge.reshape(-1)),  # [i, j, k, l] blocks of n_interior each
+            # scatter targets of the backward: j, i for lengths, then i, j, k, l for dihedrals
+            "scatter": t(np.concatenate([topo.edges[:, 1], topo.edges[:, 0], hinge.reshape(-1)])),
         }
     return cache[key]
 
@@ -55,20 +54,61 @@ def split_z(z, n_edges: int):
 
 
 # --------------------------------------------------------------------------- closed-form pieces
-def _hinge_geometry(V: torch.Tensor, idx: dict):
-    xi, xj = V[..., idx["hi"], :], V[..., idx["hj"], :]
-    xk, xl = V[..., idx["hk"], :], V[..., idx["hl"], :]
-    d = xj - xi
-    Nk = torch.linalg.cross(d, xk - xi)
-    Nl = torch.linalg.cross(xl - xj, d)
+# Vectors are kept as triples of (..., n) tensors ("structure of arrays"): on CPU this makes every
+# elementwise op and the 3-term dot products several times faster than (..., n, 3) layouts.
+def _gather(V: torch.Tensor, index: torch.Tensor, parts: int):
+    """Components of ``V[..., index, :]`` split into ``parts`` equal blocks: a list of xyz triples."""
+    comps = [V[..., c].index_select(-1, index) for c in range(3)]
+    return [tuple(c_.chunk(parts, dim=-1)[p] for c_ in comps) for p in range(parts)]
+
+
+def _sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _scale(s, a):
+    return (s * a[0], s * a[1], s * a[2])
+
+
+def _hinges(V: torch.Tensor, idx: dict):
+    xi, xj, xk, xl = _gather(V, idx["hinge"], 4)
+    d = _sub(xj, xi)
+    Nk = _cross(d, _sub(xk, xi))
+    Nl = _cross(_sub(xl, xj), d)
     return xi, xj, xk, xl, d, Nk, Nl
 
 
-def _dihedral_values(d, Nk, Nl):
-    dn = torch.linalg.vector_norm(d, dim=-1)
-    s = (torch.linalg.cross(Nk, Nl) * d).sum(-1) / dn
-    c = (Nk * Nl).sum(-1)
-    return torch.atan2(s, c)
+def _edge_vectors(V: torch.Tensor, idx: dict):
+    xi, xj = _gather(V, idx["edge_ends"], 2)
+    return _sub(xj, xi)
+
+
+def _nric_gradients_soa(V: torch.Tensor, topo: Topology):
+    idx = _indices(topo, V.device)
+    d_all = _edge_vectors(V, idx)
+    inv_len = torch.rsqrt(_dot(d_all, d_all))
+    dl = _scale(inv_len, d_all)
+    xi, xj, xk, xl, d, Nk, Nl = _hinges(V, idx)
+    dd = _dot(d, d)
+    dn = torch.sqrt(dd)
+    gk = _scale(-dn / _dot(Nk, Nk), Nk)
+    gl = _scale(-dn / _dot(Nl, Nl), Nl)
+    inv_dd = 1.0 / dd
+    a_k = _dot(_sub(xk, xj), d) * inv_dd
+    a_l = _dot(_sub(xl, xj), d) * inv_dd
+    b_k = _dot(_sub(xi, xk), d) * inv_dd
+    b_l = _dot(_sub(xi, xl), d) * inv_dd
+    gi = tuple(a_k * gk[c] + a_l * gl[c] for c in range(3))
+    gj = tuple(b_k * gk[c] + b_l * gl[c] for c in range(3))
+    return dl, (gi, gj, gk, gl)
 
 
 def _nric_gradients(V: torch.Tensor, topo: Topology):
@@ -81,27 +121,18 @@ def _nric_gradients(V: torch.Tensor, topo: Topology):
     dtheta : (..., n_interior_edges, 4, 3) tensor
         ``d dihedrals[e] / d (x_i, x_j, x_k, x_l)`` for the interior edges.
     """
-    idx = _indices(topo, V.device)
-    d_all = V[..., idx["ej"], :] - V[..., idx["ei"], :]
-    dl = d_all / torch.linalg.vector_norm(d_all, dim=-1, keepdim=True)
-
-    xi, xj, xk, xl, d, Nk, Nl = _hinge_geometry(V, idx)
-    dd = (d * d).sum(-1, keepdim=True)
-    dn = torch.sqrt(dd)
-    gk = -dn * Nk / (Nk * Nk).sum(-1, keepdim=True)
-    gl = -dn * Nl / (Nl * Nl).sum(-1, keepdim=True)
-    gi = ((xk - xj) * d).sum(-1, keepdim=True) / dd * gk + ((xl - xj) * d).sum(-1, keepdim=True) / dd * gl
-    gj = ((xi - xk) * d).sum(-1, keepdim=True) / dd * gk + ((xi - xl) * d).sum(-1, keepdim=True) / dd * gl
-    return dl, torch.stack([gi, gj, gk, gl], dim=-2)
+    dl, g = _nric_gradients_soa(V, topo)
+    return torch.stack(dl, -1), torch.stack([torch.stack(gv, -1) for gv in g], -2)
 
 
 def _forward(V: torch.Tensor, topo: Topology) -> torch.Tensor:
     idx = _indices(topo, V.device)
-    d_all = V[..., idx["ej"], :] - V[..., idx["ei"], :]
-    lengths = torch.linalg.vector_norm(d_all, dim=-1)
-    _, _, _, _, d, Nk, Nl = _hinge_geometry(V, idx)
+    d_all = _edge_vectors(V, idx)
+    lengths = torch.sqrt(_dot(d_all, d_all))
+    _, _, _, _, d, Nk, Nl = _hinges(V, idx)
+    sin_part = _dot(_cross(Nk, Nl), d) / torch.sqrt(_dot(d, d))
     dihedrals = V.new_zeros(lengths.shape)
-    dihedrals[..., idx["interior"]] = _dihedral_values(d, Nk, Nl)
+    dihedrals[..., idx["interior"]] = torch.atan2(sin_part, _dot(Nk, Nl))
     return torch.cat([lengths, dihedrals], dim=-1)
 
 
@@ -128,14 +159,14 @@ class _NRICMap(torch.autograd.Function):
 def _vjp(V: torch.Tensor, grad_z: torch.Tensor, topo: Topology) -> torch.Tensor:
     idx = _indices(topo, V.device)
     n_edges = topo.n_edges
-    dl, dtheta = _nric_gradients(V, topo)
-    g_len = grad_z[..., :n_edges, None] * dl
-    g_th = grad_z[..., n_edges:][..., idx["interior"], None, None] * dtheta
-    out = torch.zeros_like(V)
-    out = out.index_add(-2, idx["ej"], g_len).index_add(-2, idx["ei"], -g_len)
-    for slot, name in enumerate(("hi", "hj", "hk", "hl")):
-        out = out.index_add(-2, idx[name], g_th[..., slot, :])
-    return out
+    dl, g = _nric_gradients_soa(V, topo)
+    w_len = grad_z[..., :n_edges]
+    w_th = grad_z[..., n_edges:].index_select(-1, idx["interior"])
+    out = []
+    for c in range(3):  # one scatter per coordinate: d/dx_j, d/dx_i, then the four hinge vertices
+        contrib = torch.cat([w_len * dl[c], -w_len * dl[c]] + [w_th * gv[c] for gv in g], dim=-1)
+        out.append(V.new_zeros(V.shape[:-1]).index_add(-1, idx["scatter"], contrib))
+    return torch.stack(out, dim=-1)
 
 
 # --------------------------------------------------------------------------- public API

@@ -1,0 +1,385 @@
+"""Time-discrete geodesics between two meshes in NRIC, and the baselines it is compared with.
+
+``interpolate(A, B, F, n_steps)`` is the main entry point. Methods:
+
+``"geodesic"``
+    minimise the path energy ``K sum_s W[z_s, z_{s+1}]`` over the NRIC of the ``K - 1`` inner shapes subject to
+    integrability ``G(z_k) = 0`` (the NRIC method of Sassen et al. 2020), then integrate each shape back to
+    positions. Solvers: ``"kkt"`` (default; Newton on the KKT system, :func:`nric.optim.kkt_newton`) and
+    ``"augmented-lagrangian"`` (the reference implementation's method, :func:`nric.optim.augmented_lagrangian`).
+``"nodal"``
+    the same energy minimised over vertex positions (the classical approach; rigid motions fixed by a gauge).
+``"linear"``
+    linear blend of the NRIC, each blend reconstructed by least squares.
+
+References
+----------
+Sassen, Heeren, Hildebrandt, Rumpf. Geometric optimization using nonlinear rotation-invariant coordinates.
+CAGD 77 (2020) 101829.
+Heeren, Rumpf, Schröder, Wardetzky, Wirth. Exploring the geometry of the space of shells. CGF 33(5) (2014).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .coords import to_nric
+from .errors import ConvergenceWarning, MeshValidationError
+from .topology import Topology, check_same_connectivity
+
+__all__ = ["interpolate", "InterpolationResult", "start_path", "place_frames", "path_energy"]
+
+METHODS = ("geodesic", "linear", "nodal")
+SOLVERS = ("kkt", "augmented-lagrangian")
+STARTS = ("linear", "half", "least-squares")
+
+
+@dataclass
+class InterpolationResult:
+    """A discrete path of ``n_steps + 1`` shapes from A to B.
+
+    Attributes
+    ----------
+    vertices : (n_steps + 1, n_vertices, 3) float64 array
+        Positions; ``vertices[0]`` is A and ``vertices[-1]`` is B, exactly as given.
+    faces : (n_faces, 3) int64 array
+    z : (n_steps + 1, 2 * n_edges) float64 array
+        NRIC of every shape (optimised values for the geodesic; of the reconstructed meshes otherwise).
+    path_energy : float
+        ``K * sum(step_energies)``.
+    step_energies : (n_steps,) float64 array
+        ``W[z_s, z_{s+1}]``, evaluated on the NRIC of the output meshes.
+    max_integrability_violation : float
+        ``max |G(z_k)|`` over the inner shapes of ``z``.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    z: np.ndarray
+    method: str
+    solver: str | None
+    n_steps: int
+    path_energy: float
+    step_energies: np.ndarray
+    max_integrability_violation: float
+    success: bool
+    message: str
+    iterations: int
+    n_factorizations: int
+    wall_time_s: dict
+    settings: dict = field(default_factory=dict)
+    solver_result: object = None
+
+    def report(self) -> dict:
+        """Plain-JSON summary (the CLI's report file)."""
+        n_edges = self.z.shape[1] // 2
+        return {
+            "method": self.method,
+            "solver": self.solver,
+            "n_steps": self.n_steps,
+            "n_vertices": int(self.vertices.shape[1]),
+            "n_edges": int(n_edges),
+            "n_faces": int(len(self.faces)),
+            "path_energy": float(self.path_energy),
+            "step_energies": [float(w) for w in self.step_energies],
+            "max_integrability_violation": float(self.max_integrability_violation),
+            "iterations": int(self.iterations),
+            "n_factorizations": int(self.n_factorizations),
+            "wall_time_s": {k: float(v) for k, v in self.wall_time_s.items()},
+            "success": bool(self.success),
+            "message": self.message,
+            "settings": self.settings,
+        }
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def start_path(z_start, z_end, n_steps: int, kind: str = "linear", *, topo=None, V_start=None, energy=None):
+    """Initial NRIC path ``(n_steps + 1, 2E)``.
+
+    ``"linear"``: ``z_k = (1 - k/K) z_0 + (k/K) z_K``. ``"half"``: the first ``floor((K-1)/2)`` inner shapes are
+    ``z_0``, the rest ``z_K`` (the reference implementation's start). ``"least-squares"``: the linear blend with
+    every inner shape replaced by the NRIC of its least-squares reconstruction (integrable), warm-started from the
+    previous shape (needs ``topo`` and ``V_start``).
+    """
+    K = int(n_steps)
+    z_start = np.asarray(z_start, np.float64)
+    z_end = np.asarray(z_end, np.float64)
+    t = (np.arange(K + 1) / K)[:, None]
+    if kind == "linear":
+        return (1 - t) * z_start + t * z_end
+    if kind == "half":
+        Z = np.repeat(z_end[None], K + 1, axis=0)
+        Z[: 1 + (K - 1) // 2] = z_start
+        return Z
+    if kind == "least-squares":
+        if topo is None or V_start is None:
+            raise ValueError("start 'least-squares' needs topo and V_start")
+        from .reconstruct import reconstruct
+
+        Z = (1 - t) * z_start + t * z_end
+        V_prev = np.asarray(V_start, np.float64)
+        for k in range(1, K):  # loop over path steps
+            rec = reconstruct(Z[k], topo, method="least-squares", V0=V_prev, like=V_start)
+            V_prev = np.asarray(rec.V)
+            Z[k] = to_nric(V_prev, topo)
+        return Z
+    raise ValueError(f"start must be one of {STARTS}, got {kind!r}")
+
+
+def _kabsch(X, Y, weights=None):
+    """Rotation ``R`` and translation ``t`` minimising ``sum w |X R + t - Y|^2`` (proper rotations only)."""
+    w = np.ones(len(X)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    cx, cy = w @ X, w @ Y
+    C = ((X - cx) * w[:, None]).T @ (Y - cy)
+    U, _, Wt = np.linalg.svd(C)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Wt)) or 1.0])
+    R = U @ D @ Wt
+    return R, cy - cx @ R
+
+
+def place_frames(frames, A, B):
+    """Rigidly place inner frames so the sequence plays smoothly from A to B.
+
+    Frame ``k`` (``t = k/K``) is moved by the rigid motion that best fits it to the position blend
+    ``(1 - t) A + t B``; that target moves continuously with ``t``, so consecutive frames do not jump. The first
+    and last frames are replaced by A and B exactly.
+    """
+    frames = np.array(frames, dtype=np.float64)
+    K = len(frames) - 1
+    out = frames.copy()
+    for k in range(1, K):  # loop over path steps
+        t = k / K
+        target = (1 - t) * A + t * B
+        R, tr = _kabsch(frames[k], target)
+        out[k] = frames[k] @ R + tr
+    out[0] = A
+    out[-1] = B
+    return out
+
+
+def path_energy(vertices, topo: Topology, *, bending_weight=1e-3, mu=1.0, lam=1.0):
+    """``(path_energy, step_energies)`` of a sequence of meshes ``(K + 1, n_vertices, 3)``."""
+    from .energies import ShellEnergy
+
+    V = np.asarray(vertices, np.float64)
+    K = len(V) - 1
+    Z = torch.from_numpy(to_nric(V, topo))
+    energy = ShellEnergy(topo, bending_weight=bending_weight, mu=mu, lam=lam)
+    with torch.no_grad():
+        w = energy.value(Z[:-1], Z[1:], check=False).numpy()
+    return float(K * w.sum()), w
+
+
+def _validate_pair(A, B, F):
+    A = np.asarray(A)
+    B = np.asarray(B)
+    for name, V in (("A", A), ("B", B)):
+        if V.ndim != 2 or V.shape[1] != 3:
+            raise MeshValidationError(f"{name}: expected vertex positions of shape (n_vertices, 3), got {V.shape}")
+        if not np.issubdtype(V.dtype, np.floating):
+            V = V.astype(np.float64)
+        if not np.all(np.isfinite(V)):
+            bad = int(np.flatnonzero(~np.isfinite(V).all(1))[0])
+            raise MeshValidationError(f"{name}: coordinates must be finite, vertex {bad} is {V[bad].tolist()}")
+    if len(A) != len(B):
+        check_same_connectivity(F, F, len(A), len(B))
+    topo = Topology.from_faces(F, len(A), name="F")
+    return np.asarray(A, np.float64), np.asarray(B, np.float64), topo
+
+
+# ---------------------------------------------------------------------------------------------- main entry
+def interpolate(
+    A,
+    B,
+    F,
+    n_steps: int,
+    *,
+    method: str = "geodesic",
+    solver: str = "kkt",
+    start: str = "linear",
+    bending_weight: float = 1e-3,
+    mu: float = 1.0,
+    lam: float = 1.0,
+    tol: float | None = None,
+    max_iter: int | None = None,
+    spd_backend: str = "auto",
+    progress=None,
+) -> InterpolationResult:
+    """Interpolate mesh A to mesh B (same faces ``F``) by ``n_steps`` segments.
+
+    Parameters
+    ----------
+    A, B : (n_vertices, 3) float arrays
+        End shapes in correspondence.
+    F : (n_faces, 3) int array
+    n_steps : int
+        Number of segments ``K >= 1``; the result holds ``K + 1`` shapes.
+    method : {"geodesic", "linear", "nodal"}
+    solver : {"kkt", "augmented-lagrangian"}
+        For ``method="geodesic"``. ``"kkt"`` also solves the nodal problem (as unconstrained Newton).
+    start : {"linear", "half", "least-squares"}
+        Initial path for the geodesic solvers.
+    bending_weight, mu, lam : float
+        Energy parameters (NRIC.md §5): ``W = W_mem(mu, lam) + bending_weight * W_bend``.
+    tol : float, optional
+        Optimality tolerance (relative to the start gradient); constraint tolerance is ``1e-11``.
+    max_iter : int, optional
+    progress : callable(dict), optional
+        Called after every solver iteration with the iteration record.
+
+    Returns
+    -------
+    InterpolationResult
+    """
+    from .energies import ShellEnergy
+
+    t0 = time.perf_counter()
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    if int(n_steps) != n_steps or n_steps < 1:
+        raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
+    n_steps = int(n_steps)
+    if bending_weight < 0 or mu <= 0 or lam < 0:
+        raise ValueError(f"need bending_weight >= 0, mu > 0, lam >= 0; got {bending_weight}, {mu}, {lam}")
+    A, B, topo = _validate_pair(A, B, F)
+    settings = {"start": start, "bending_weight": bending_weight, "mu": mu, "lambda": lam, "tol": tol,
+                "max_iter": max_iter}
+    energy = ShellEnergy(topo, bending_weight=bending_weight, mu=mu, lam=lam)
+    zA, zB = to_nric(A, topo), to_nric(B, topo)
+    callback = None if progress is None else (lambda it, x, info: progress(info))
+
+    if method == "linear":
+        Z = start_path(zA, zB, n_steps, "linear")
+        t_setup = time.perf_counter()
+        t_opt = t_setup
+        frames, rec_ok = _reconstruct_path(Z, topo, A, B, force_lsq=True)
+        t_rec = time.perf_counter()
+        success, message, iters, nfac, solver_name, sres = rec_ok, (
+            "linear blend reconstructed by least squares" if rec_ok else
+            "least-squares reconstruction did not converge for some blends"), 0, 0, None, None
+        Z_report = to_nric(frames, topo)
+    elif method == "geodesic":
+        from .integrability import Integrability
+        from .path import NRICPathProblem
+
+        constraints = Integrability(topo)
+        problem = NRICPathProblem(topo, energy, zA, zB, n_steps, constraints)
+        Z0 = start_path(zA, zB, n_steps, start, topo=topo, V_start=A)
+        x0 = problem.x_from_path(Z0)
+        t_setup = time.perf_counter()
+        if problem.n == 0:
+            sres = None
+            x = x0
+            success, message, iters, nfac = True, "no inner shapes (n_steps = 1)", 0, 0
+        else:
+            sres = _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback)
+            x = sres.x
+            success, message = sres.success, sres.message
+            iters, nfac = sres.stats.n_iterations, sres.stats.n_factorizations
+        Z = problem.path(x).numpy()
+        t_opt = time.perf_counter()
+        frames, rec_ok = _reconstruct_path(Z, topo, A, B)
+        t_rec = time.perf_counter()
+        solver_name = solver
+        Z_report = Z
+        if not rec_ok:
+            success = False
+            message += "; some shapes could not be reconstructed exactly"
+    else:  # nodal
+        from .nodal_path import solve_nodal_geodesic
+
+        t_setup = time.perf_counter()
+        frames_raw, sres = solve_nodal_geodesic(topo, A, B, n_steps, bending_weight=bending_weight, mu=mu,
+                                                lam=lam, tol=tol, max_iter=max_iter, spd_backend=spd_backend,
+                                                callback=callback)
+        t_opt = time.perf_counter()
+        frames = place_frames(frames_raw, A, B)
+        t_rec = time.perf_counter()
+        success, message = sres.success, sres.message
+        iters, nfac = sres.stats.n_iterations, sres.stats.n_factorizations
+        solver_name = "newton"
+        Z_report = to_nric(frames, topo)
+
+    # Energies from the output meshes, so what is reported is what was written.
+    Zf = torch.from_numpy(to_nric(frames, topo))
+    with torch.no_grad():
+        w = energy.value(Zf[:-1], Zf[1:], check=False).numpy()
+    from .integrability import Integrability
+
+    G = Integrability(topo).values(torch.from_numpy(np.ascontiguousarray(Z_report[1:-1]))).numpy() \
+        if n_steps > 1 else np.zeros(0)
+    max_violation = float(np.abs(G).max(initial=0.0))
+    t_end = time.perf_counter()
+    if not success:
+        warnings.warn(f"interpolate: {message}", ConvergenceWarning, stacklevel=2)
+    return InterpolationResult(
+        vertices=frames,
+        faces=topo.faces.copy(),
+        z=np.asarray(Z_report),
+        method=method,
+        solver=solver_name,
+        n_steps=n_steps,
+        path_energy=float(n_steps * w.sum()),
+        step_energies=w,
+        max_integrability_violation=max_violation,
+        success=bool(success),
+        message=message,
+        iterations=int(iters),
+        n_factorizations=int(nfac),
+        wall_time_s={"setup": t_setup - t0, "optimisation": t_opt - t_setup, "reconstruction": t_rec - t_opt,
+                     "total": t_end - t0},
+        settings=settings,
+        solver_result=sres,
+    )
+
+
+def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback):
+    from .optim import kkt_newton
+
+    if solver == "kkt":
+        kwargs = {}
+        if tol is not None:
+            kwargs["tol_optimality"] = tol
+        if max_iter is not None:
+            kwargs["max_iter"] = max_iter
+        return kkt_newton(problem, x0, spd_backend=spd_backend, callback=callback, warn=False, **kwargs)
+    from .optim.augmented_lagrangian import augmented_lagrangian
+
+    kwargs = {}
+    if tol is not None:
+        kwargs["tol_optimality"] = tol
+    if max_iter is not None:
+        kwargs["max_outer"] = max_iter
+    return augmented_lagrangian(problem, x0, spd_backend=spd_backend, callback=callback, warn=False, **kwargs)
+
+
+def _reconstruct_path(Z, topo, A, B, force_lsq=False, integrable_tol=1e-8):
+    """Positions of every shape of an NRIC path, rigidly placed; ends are A and B exactly."""
+    from .integrability import Integrability
+    from .reconstruct import reconstruct
+
+    K = len(Z) - 1
+    frames = np.empty((K + 1, topo.n_vertices, 3))
+    frames[0], frames[-1] = A, B
+    ok = True
+    integ = Integrability(topo)
+    V_prev = A
+    for k in range(1, K):  # loop over path steps
+        zk = Z[k]
+        viol = float(np.abs(integ.values(torch.from_numpy(np.ascontiguousarray(zk))).numpy()).max(initial=0.0))
+        if not force_lsq and viol <= integrable_tol:
+            rec = reconstruct(zk, topo, method="frames", like=A)
+        else:
+            rec = reconstruct(zk, topo, method="least-squares", V0=V_prev, like=A)
+            ok = ok and bool(rec.success)
+        V_prev = np.asarray(rec.V, np.float64)
+        frames[k] = V_prev
+    return place_frames(frames, A, B), ok

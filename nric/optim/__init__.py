@@ -1,0 +1,3 @@
+"""Solvers for (equality-constrained) sparse nonlinear problems; see :mod:`nric.optim.problem`."""
+from .problem import SolverResult, SolverStats  # noqa: F401
+from .sqp import kkt_newton  # noqa: F401

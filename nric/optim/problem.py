@@ -1,0 +1,71 @@
+"""The interface between equality-constrained problems and the solvers in :mod:`nric.optim`.
+
+A problem is any object with these members (``x`` a float64 numpy vector of length ``n``):
+
+``n``, ``m``
+    number of unknowns and of equality constraints (``m = 0``: unconstrained);
+``objective(x, order)``
+    ``f`` for ``order=0``, ``(f, g)`` for 1, ``(f, g, H)`` for 2, with ``H`` a symmetric ``csr_matrix``
+    (both triangles stored). ``f`` is ``+inf`` where ``x`` is inadmissible; never NaN.
+``constraints(x, order)``
+    ``c`` (``m``,) for 0, ``(c, J)`` for 1 with ``J`` an ``(m, n)`` ``csr_matrix``;
+``constraint_hessian(x, lam)``
+    ``sum_r lam[r] * Hess c_r(x)`` as a symmetric ``csr_matrix``.
+
+Solvers return :class:`SolverResult`, shaped like :class:`scipy.optimize.OptimizeResult`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["SolverResult", "SolverStats"]
+
+
+@dataclass
+class SolverStats:
+    """Counters every solver keeps (reported by the CLI)."""
+
+    n_iterations: int = 0
+    n_inner_iterations: int = 0
+    n_factorizations: int = 0
+    n_function_evaluations: int = 0
+    n_hessian_evaluations: int = 0
+    max_shift: float = 0.0
+    history: list = field(default_factory=list)
+
+
+@dataclass
+class SolverResult:
+    """Outcome of a solve.
+
+    Attributes
+    ----------
+    x : (n,) float64 array
+    fun : float
+        Objective at ``x``.
+    lam : (m,) float64 array or None
+        Lagrange multipliers of ``L = f - lam . c``.
+    constraint_violation : float
+        ``max |c(x)|`` (0 for unconstrained problems).
+    optimality : float
+        ``max |grad L(x)|``, the absolute first-order residual.
+    success : bool
+    message : str
+    stats : SolverStats
+    """
+
+    x: np.ndarray
+    fun: float
+    lam: np.ndarray | None
+    constraint_violation: float
+    optimality: float
+    success: bool
+    message: str
+    stats: SolverStats
+
+    @property
+    def nit(self) -> int:
+        return self.stats.n_iterations
