@@ -176,12 +176,33 @@ def _cholmod(A: sp.csr_matrix, n: int):
         raise NotPositiveDefiniteError("matrix has non-finite entries")
     # cholespy reads the lower triangle of CSR? It uses CHOLMOD with stype from the full matrix; pass it whole.
     try:
-        solver = CholeskySolverD(
-            n, A.indptr.astype(np.int32), A.indices.astype(np.int32), A.data.astype(np.float64), MatrixType.CSR
-        )
+        with _quiet_c_stderr():  # CHOLMOD prints a warning line on every failed attempt
+            solver = CholeskySolverD(
+                n, A.indptr.astype(np.int32), A.indices.astype(np.int32), A.data.astype(np.float64), MatrixType.CSR
+            )
     except ValueError as exc:  # "Matrix is not positive definite!"
         raise NotPositiveDefiniteError(str(exc)) from None
     return _CholmodFactor(solver, n)
+
+
+class _quiet_c_stderr:
+    """Redirect the C-level stderr to /dev/null for the duration (Python's sys.stderr is unaffected)."""
+
+    def __enter__(self):
+        try:
+            self._saved = os.dup(2)
+            self._null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(self._null, 2)
+        except OSError:
+            self._saved = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._saved is not None:
+            os.dup2(self._saved, 2)
+            os.close(self._saved)
+            os.close(self._null)
+        return False
 
 
 def _superlu_symmetric(A: sp.csc_matrix, permc_spec: str):

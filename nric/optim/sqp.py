@@ -196,16 +196,20 @@ def _factorize_with_shift(HL, JtJ, rho, shift, spd, stats, max_tries):
     base = base.tocsr()
     eye = sp.identity(n, format="csr")
     diag_scale = max(float(np.abs(base.diagonal()).mean()), 1e-12)
-    # Try without a shift first; after a shifted step, start from a reduced shift (as interior point codes do).
-    trial = 0.0 if shift == 0.0 else shift / 3.0
+    # Always try without a shift first; after a shifted step, restart the search from a reduced shift (as
+    # interior point codes do) rather than from the smallest one.
+    trial = 0.0
     for _ in range(max_tries):
         try:
             A = base + trial * eye if trial else base
             factor = spd.factorize(A)
             stats.max_shift = max(stats.max_shift, trial)
-            return factor, (trial if trial else 0.0)
+            return factor, trial
         except NotPositiveDefiniteError:
-            trial = max(1e-8 * diag_scale, 8.0 * trial)
+            if trial == 0.0:
+                trial = max(1e-8 * diag_scale, shift / 3.0)
+            else:
+                trial *= 8.0
     return None, trial
 
 
