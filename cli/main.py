@@ -1,0 +1,235 @@
+"""The ``nric`` command: ``nric [-v | -q] COMMAND ...``.
+
+Subcommands mirror the pipeline. Each lives in a module named in :data:`COMMAND_MODULES` that exposes
+``add_parsers(subparsers)``, which registers its commands through :func:`add_command` (a handler taking the
+parsed ``argparse.Namespace`` and returning an exit code or ``None``). A listed module that does not exist
+yet is skipped, so a new command only needs its module. Modules import nothing heavy at import time: numpy,
+torch, trimesh and polyscope are imported inside the handlers, which keeps ``nric --help`` instant.
+
+Exit codes: 0 success; 1 the command ran but a solver reported ``success=False`` (its result is written);
+2 a user error (missing file, invalid mesh, mismatched meshes, bad arguments), reported as one line
+``nric: error: ...`` on stderr without a traceback (``-v`` logs the traceback at debug level).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import logging
+import os
+import sys
+
+__all__ = [
+    "COMMAND_MODULES",
+    "LOGGING_FLAGS",
+    "UserError",
+    "ArgumentParser",
+    "add_command",
+    "build_parser",
+    "configure_torch_threads",
+    "is_user_error",
+    "main",
+    "run",
+    "version",
+]
+
+PROG = "nric"
+COMMAND_MODULES = ("commands_core", "commands_interpolate", "view")
+THREADS_ENV = "NRIC_NUM_THREADS"
+
+log = logging.getLogger("nric.cli")
+
+
+class UserError(Exception):
+    """A mistake the CLI reports in one line with exit code 2 (bad arguments, bad environment, missing extra)."""
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse that raises :class:`UserError` instead of printing usage and exiting."""
+
+    def error(self, message):
+        raise UserError(f"{message} (see '{self.prog} --help')")
+
+
+class _VersionAction(argparse.Action):
+    """``--version``, computed only when asked for (reading package metadata is not free)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show the version and exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"{parser.prog} {version()}")
+        parser.exit()
+
+
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError, version as dist_version
+
+    try:
+        return dist_version("nric")
+    except PackageNotFoundError:
+        return "(not installed: running from a checkout)"
+
+
+def _logging_flags() -> argparse.ArgumentParser:
+    parent = argparse.ArgumentParser(add_help=False)
+    group = parent.add_mutually_exclusive_group()
+    group.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                       help="more messages (-vv: debug, with tracebacks of errors)")
+    group.add_argument("-q", "--quiet", action="count", default=argparse.SUPPRESS,
+                       help="fewer messages (-qq: errors only)")
+    return parent
+
+
+LOGGING_FLAGS = _logging_flags()  # parent parser with -v/-q, for every command's own parser
+
+
+def add_command(subparsers, name: str, handler, *, help: str, description: str | None = None,
+                epilog: str | None = None) -> argparse.ArgumentParser:
+    """Register subcommand ``name`` running ``handler(args)``; returns its parser for the arguments."""
+    parser = subparsers.add_parser(
+        name, help=help, description=description or help, epilog=epilog, parents=[LOGGING_FLAGS],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.set_defaults(handler=handler)
+    return parser
+
+
+def command_modules():
+    """The command modules that exist, in :data:`COMMAND_MODULES` order."""
+    package = __package__ or "nric_cli"
+    for name in COMMAND_MODULES:
+        full = f"{package}.{name}"
+        try:
+            yield importlib.import_module(full)
+        except ModuleNotFoundError as exc:
+            if exc.name != full:  # the module exists but one of its imports is missing: a real error
+                raise
+
+
+def build_parser() -> ArgumentParser:
+    parser = ArgumentParser(
+        prog=PROG,
+        description="Shape interpolation of triangle meshes in nonlinear rotation-invariant coordinates "
+                    "(edge lengths and dihedral angles).",
+        epilog="exit codes: 0 success, 1 a solver did not converge (result still written), 2 user error.\n"
+               f"{THREADS_ENV}: torch threads for the computation (default 1).",
+        parents=[LOGGING_FLAGS],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action=_VersionAction)
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
+    subparsers.required = True
+    for module in command_modules():
+        module.add_parsers(subparsers)
+    return parser
+
+
+def configure_torch_threads() -> int:
+    """Set torch's intra-op threads from ``$NRIC_NUM_THREADS`` (default 1) and return the number.
+
+    Small tensor operations run faster single-threaded on small machines; call this at the start of every
+    handler that computes with torch.
+    """
+    raw = os.environ.get(THREADS_ENV, "1")
+    try:
+        n_threads = int(raw)
+    except ValueError:
+        n_threads = 0
+    if n_threads < 1:
+        raise UserError(f"{THREADS_ENV} must be a positive integer, got {raw!r}")
+    import torch
+
+    torch.set_num_threads(n_threads)
+    return n_threads
+
+
+def is_user_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is the user's mistake (reported in one line) rather than a bug (traceback)."""
+    if isinstance(exc, (UserError, OSError)):
+        return True
+    errors = sys.modules.get("nric.errors")  # not imported before a handler ran: then it cannot be one
+    return errors is not None and isinstance(exc, errors.NRICError)
+
+
+def one_line(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        message = f"{exc.filename}: {exc.strerror}"
+    else:
+        message = str(exc) or type(exc).__name__
+    return " ".join(message.split())
+
+
+class _Formatter(logging.Formatter):
+    def __init__(self, prog: str, debug: bool):
+        super().__init__()
+        self.prog = prog
+        self.debug = debug
+
+    def format(self, record):
+        text = record.getMessage()
+        if record.levelno >= logging.WARNING:
+            text = f"{record.levelname.lower()}: {text}"
+        if self.debug:
+            text = f"[{record.name}] {text}"
+        if record.exc_info:
+            text = f"{text}\n{self.formatException(record.exc_info)}"
+        return f"{self.prog}: {text}"
+
+
+@contextlib.contextmanager
+def _logging_to_stderr(verbosity: int, prog: str):
+    """Send the ``nric`` loggers to this run's stderr for the duration of one command, then restore them."""
+    level = {-2: logging.ERROR, -1: logging.WARNING, 0: logging.INFO}.get(max(verbosity, -2), logging.DEBUG)
+    logger = logging.getLogger("nric")
+    handler = logging.StreamHandler(sys.stderr)  # the stderr of this run (tests swap it per run)
+    handler.setFormatter(_Formatter(prog, debug=level <= logging.DEBUG))
+    previous_level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(level)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(previous_level)
+
+
+def run(parser: argparse.ArgumentParser, argv=None) -> int:
+    """Parse ``argv``, run the chosen handler, and turn user errors into one stderr line and exit code 2."""
+    prog = parser.prog
+    try:
+        args = parser.parse_args(argv)
+    except UserError as exc:
+        print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # --help and --version
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    verbosity = getattr(args, "verbose", 0) - getattr(args, "quiet", 0)
+    with _logging_to_stderr(verbosity, prog):
+        try:
+            code = args.handler(args)
+        except KeyboardInterrupt:
+            print(f"{prog}: interrupted", file=sys.stderr)
+            return 130
+        except BrokenPipeError:  # stdout closed early (``nric info x | head``): stop quietly, as cat does
+            with contextlib.suppress(OSError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 141
+        except Exception as exc:
+            if not is_user_error(exc):
+                raise
+            log.debug("traceback of the error below", exc_info=True)
+            print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
+            return 2
+    return 0 if code is None else int(code)
+
+
+def main(argv=None) -> int:
+    """Entry point of ``nric``; returns the exit code (``argv`` defaults to ``sys.argv[1:]``)."""
+    return run(build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
