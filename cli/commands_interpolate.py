@@ -1,0 +1,164 @@
+"""``nric interpolate A B --steps K --out DIR``: the shapes between two meshes, written as frames.
+
+Writes ``DIR/frame_000.ply`` ... ``DIR/frame_K.ply`` (zero-padded to at least three digits) and a JSON report
+(default ``DIR/report.json``). Everything is written into a temporary folder beside ``DIR`` and renamed into
+place at the end, so a failed or interrupted run leaves no partial frames; a non-empty ``DIR`` is refused
+unless ``--force``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .main import UserError, add_command, configure_torch_threads
+
+log = logging.getLogger("nric.cli")
+
+_SOLVERS = {"kkt": "kkt", "augmented-lagrangian": "augmented-lagrangian", "al": "augmented-lagrangian"}
+
+
+def add_parsers(subparsers) -> None:
+    p = add_command(
+        subparsers, "interpolate", handle_interpolate,
+        help="interpolate mesh A to mesh B (time-discrete geodesic in NRIC)",
+        description="Compute the shapes between two meshes with the same connectivity and write them as "
+                    "frames DIR/frame_000.ply ... DIR/frame_K.ply plus a JSON report. The default method "
+                    "minimises the discrete path energy over the edge lengths and dihedral angles of the "
+                    "inner shapes under the integrability conditions (Sassen et al. 2020).",
+        epilog="exit code 1: the solver reported success=False (frames and report are still written).",
+    )
+    p.add_argument("mesh_a", metavar="A", type=Path, help="start mesh")
+    p.add_argument("mesh_b", metavar="B", type=Path, help="end mesh (same connectivity as A)")
+    p.add_argument("--steps", "-K", dest="steps", type=int, required=True,
+                   help="number of segments K (K + 1 frames, both ends included)")
+    p.add_argument("--out", "-o", dest="out", type=Path, required=True, help="output folder")
+    p.add_argument("--method", choices=("geodesic", "linear", "nodal"), default="geodesic",
+                   help="geodesic: NRIC geodesic (default); linear: linear NRIC blend reconstructed by least "
+                        "squares; nodal: the same geodesic computed in vertex positions")
+    p.add_argument("--solver", choices=tuple(_SOLVERS), default="kkt",
+                   help="for --method geodesic: kkt (Newton on the KKT system, default) or "
+                        "augmented-lagrangian (the reference implementation's solver; 'al' for short)")
+    p.add_argument("--start", choices=("linear", "half", "least-squares"), default="linear",
+                   help="initial path for the geodesic solver (default: linear NRIC blend)")
+    p.add_argument("--bending-weight", type=float, default=1e-3, help="weight of the bending energy (1e-3)")
+    p.add_argument("--mu", type=float, default=1.0, help="membrane shear modulus mu (1)")
+    p.add_argument("--lambda", dest="lam", type=float, default=1.0, help="membrane bulk modulus lambda (1)")
+    p.add_argument("--tol", type=float, default=None, help="optimality tolerance, relative to the start")
+    p.add_argument("--max-iter", type=int, default=None, help="iteration limit of the solver")
+    p.add_argument("--format", choices=("ply", "obj"), default="ply", help="frame file format (ply)")
+    p.add_argument("--report", type=Path, default=None, help="report file (default DIR/report.json)")
+    p.add_argument("--force", action="store_true", help="replace a non-empty output folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
+
+
+class _Progress:
+    """One status line on stderr, rewritten in place on a terminal and appended otherwise."""
+
+    def __init__(self, enabled: bool, label: str):
+        self.enabled = enabled
+        self.label = label
+        self.tty = sys.stderr.isatty()
+        self.t0 = time.perf_counter()
+        self.drawn = False
+
+    def __call__(self, info: dict) -> None:
+        if not self.enabled:
+            return
+        text = (f"{self.label}: iteration {info['iteration']:3d}  energy {info['f']:.10g}  "
+                f"|G| {info.get('violation', 0.0):.1e}  |grad| {info.get('optimality', 0.0):.1e}  "
+                f"{time.perf_counter() - self.t0:6.1f} s")
+        if self.tty:
+            sys.stderr.write("\r" + text + "\x1b[K")
+        else:
+            sys.stderr.write(text + "\n")
+        sys.stderr.flush()
+        self.drawn = True
+
+    def close(self) -> None:
+        if self.enabled and self.drawn and self.tty:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _check_output_folder(out: Path, inputs, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: expected a folder, found a file")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise UserError(f"--out {out}: folder is not empty (use --force to replace it)")
+        resolved = out.resolve()
+        for path in inputs:
+            if resolved in Path(path).resolve().parents:
+                raise UserError(f"--out {out}: refusing to replace a folder that holds the input {path}")
+
+
+def handle_interpolate(args) -> int:
+    if args.steps < 1:
+        raise UserError(f"--steps must be at least 1, got {args.steps}")
+    if args.bending_weight < 0 or args.mu <= 0 or args.lam < 0:
+        raise UserError(f"need --bending-weight >= 0, --mu > 0, --lambda >= 0; got {args.bending_weight}, "
+                        f"{args.mu}, {args.lam}")
+    if args.tol is not None and not args.tol > 0:
+        raise UserError(f"--tol must be positive, got {args.tol}")
+    if args.max_iter is not None and args.max_iter < 1:
+        raise UserError(f"--max-iter must be at least 1, got {args.max_iter}")
+    inputs = [args.mesh_a, args.mesh_b]
+    _check_output_folder(args.out, inputs, args.force)
+    configure_torch_threads()
+
+    from nric.geodesic import interpolate
+    from nric.io import atomic_write, check_output_path, load_mesh, save_mesh
+    from nric.topology import check_same_connectivity
+
+    A, F_a = load_mesh(args.mesh_a)
+    B, F_b = load_mesh(args.mesh_b)
+    check_same_connectivity(F_a, F_b, len(A), len(B), names=(str(args.mesh_a), str(args.mesh_b)))
+    if args.report is not None:
+        check_output_path(args.report, inputs=inputs)
+
+    solver = _SOLVERS[args.solver]
+    label = args.method if args.method != "geodesic" else f"geodesic/{solver}"
+    progress = _Progress(not args.no_progress and log.getEffectiveLevel() <= logging.INFO, label)
+    try:
+        result = interpolate(A, B, F_a, args.steps, method=args.method, solver=solver, start=args.start,
+                             bending_weight=args.bending_weight, mu=args.mu, lam=args.lam, tol=args.tol,
+                             max_iter=args.max_iter, progress=progress)
+    finally:
+        progress.close()
+
+    report = result.report()
+    report["inputs"] = [str(args.mesh_a), str(args.mesh_b)]
+    digits = max(3, len(str(args.steps)))
+    out = args.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        for k, V in enumerate(result.vertices):
+            save_mesh(tmp / f"frame_{k:0{digits}d}.{args.format}", V, result.faces, inputs=inputs)
+        report["frames"] = [f"frame_{k:0{digits}d}.{args.format}" for k in range(len(result.vertices))]
+        if args.report is None:
+            (tmp / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if args.report is not None:
+        args.report.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_write(args.report, "w", inputs=inputs) as fh:
+            fh.write(json.dumps(report, indent=2) + "\n")
+
+    log.info("wrote %d frames to %s: path energy %.10g, max |G| %.1e, %d iterations, %d factorisations, "
+             "%.2f s", len(result.vertices), out, result.path_energy, result.max_integrability_violation,
+             result.iterations, result.n_factorizations, result.wall_time_s["total"])
+    if not result.success:
+        log.warning("the solver did not converge: %s", result.message)
+        return 1
+    return 0
