@@ -124,7 +124,7 @@ def start_path(z_start, z_end, n_steps: int, kind: str = "linear", *, topo=None,
         Z = (1 - t) * z_start + t * z_end
         V_prev = np.asarray(V_start, np.float64)
         for k in range(1, K):  # loop over path steps
-            rec = reconstruct(Z[k], topo, method="least-squares", V0=V_prev, like=V_start)
+            rec = reconstruct(Z[k], topo, method="least_squares", V0=V_prev, like=V_start)
             V_prev = np.asarray(rec.V)
             Z[k] = to_nric(V_prev, topo)
         return Z
@@ -378,7 +378,7 @@ def _reconstruct_path(Z, topo, A, B, force_lsq=False, integrable_tol=1e-8):
         if not force_lsq and viol <= integrable_tol:
             rec = reconstruct(zk, topo, method="frames", like=A)
         else:
-            rec = reconstruct(zk, topo, method="least-squares", V0=V_prev, like=A)
+            rec = reconstruct(zk, topo, method="least_squares", V0=V_prev, like=A)
             ok = ok and bool(rec.success)
         V_prev = np.asarray(rec.V, np.float64)
         frames[k] = V_prev

@@ -54,7 +54,7 @@ import torch
 from .errors import InadmissibleNRICError
 from .rotations import _local_quaternion_parts
 from .topology import Topology
-from .triangle import triangle_inequality_margin
+from .triangle import broadcast_shapes, triangle_inequality_margin
 
 __all__ = ["Integrability", "integrability", "triangle_inequality_margins", "check_admissible"]
 
@@ -233,7 +233,7 @@ class Integrability:
     def _vjp(self, z: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """``J(z)^T w`` in differentiable torch ops, ``w`` of shape ``(..., 3 * n_interior)``."""
         if self.n_interior == 0:
-            return z.new_zeros(torch.broadcast_shapes(z.shape, (*w.shape[:-1], 1)))
+            return z.new_zeros(broadcast_shapes(z.shape, (*w.shape[:-1], 1)))
         q, parts = self._quaternions(z, 1)
         pre, post = self._pre_post(q)
         wx, wy, wz = w.unflatten(-1, (self.n_interior, 3)).unsqueeze(-3).unbind(-1)  # (..., 1, n)
@@ -250,7 +250,7 @@ class Integrability:
     def _jvp(self, z: torch.Tensor, z_dot: torch.Tensor) -> torch.Tensor:
         """``J(z) z_dot`` in differentiable torch ops (forward-mode rule of :meth:`values`)."""
         if self.n_interior == 0:
-            return z_dot.new_zeros(*torch.broadcast_shapes(z.shape[:-1], z_dot.shape[:-1]), 0)
+            return z_dot.new_zeros(*broadcast_shapes(z.shape[:-1], z_dot.shape[:-1]), 0)
         q, parts = self._quaternions(z, 1)
         pre, post = self._pre_post(q)
         pad = z_dot.new_zeros(2).expand(*z_dot.shape[:-1], 2)
@@ -440,7 +440,7 @@ class Integrability:
         lam = self._check_lam(lam, z)
         dtype = torch.promote_types(z.dtype, lam.dtype)  # never downcast either
         z, lam = z.to(dtype), lam.to(dtype)
-        batch = torch.broadcast_shapes(z.shape[:-1], lam.shape[:-1])
+        batch = broadcast_shapes(z.shape[:-1], lam.shape[:-1])
         if self.n_interior == 0:
             return z.new_zeros(*batch, 0)
         W = self.max_valence
@@ -469,7 +469,7 @@ class Integrability:
         dq = _stack([parts.q_theta, parts.q_gamma], -3)  # (..., 2, W, n)
         left = _qmul(_conj(dq), _unsqueeze(u_pre, -3))
         right = _qmul(dq, _unsqueeze(post, -3))
-        shape = torch.broadcast_shapes(left[0].shape, right[0].shape)
+        shape = broadcast_shapes(left[0].shape, right[0].shape)
         h = left[0].new_zeros(*shape[:-3], 2, W, 2, W, shape[-1])  # (..., alpha, j, beta, i, n)
         for d in range(1, W):
             if d == 1:
@@ -497,7 +497,7 @@ class Integrability:
         nnz = len(rows)
         cross_map = self._idx_lazy(z.device, "hess_cross", lambda: self._hessian_layout[3])
         diag_map = self._idx_lazy(z.device, "hess_diag", lambda: self._hessian_layout[4])
-        out_batch = torch.broadcast_shapes(full.shape[:-5], diag.shape[:-4])
+        out_batch = broadcast_shapes(full.shape[:-5], diag.shape[:-4])
         out = full.new_zeros(*out_batch, nnz + 1)
         out = out.index_add(-1, cross_map, full.expand(*out_batch, *full.shape[-5:]).flatten(-5))
         out = out.index_add(-1, diag_map, diag.expand(*out_batch, *diag.shape[-4:]).flatten(-4))

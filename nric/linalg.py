@@ -5,8 +5,9 @@ Two things every Newton-type solver here does many times:
 * assemble a sparse matrix whose *pattern* never changes from fresh values — :class:`PatternAssembler` computes
   the CSR structure and the scatter map once, then each assembly is a single ``bincount``;
 * factorise a symmetric positive definite matrix and learn cheaply when it is *not* positive definite —
-  :func:`factorize_spd`, with CHOLMOD through ``cholespy`` when installed and a SuperLU fallback that keeps
-  the fill-reducing ordering across calls (:class:`SPDSolver`).
+  :class:`SPDSolver` / :func:`factorize_spd`, with CHOLMOD's supernodal Cholesky (through cvxopt, or cholespy)
+  when installed and a SuperLU fallback, each reusing its symbolic analysis or ordering across calls, and
+  optionally a nested-dissection ordering from METIS (:func:`nested_dissection_order`, through pymetis).
 
 The SuperLU path runs in symmetric mode without row pivoting, so ``U`` holds the pivots of an ``LDL^T``
 factorisation; all positive means positive definite. This is only used as an SPD test-and-solve, where
@@ -28,6 +29,7 @@ __all__ = [
     "SPDSolver",
     "factorize_spd",
     "available_spd_backends",
+    "nested_dissection_order",
 ]
 
 
@@ -82,13 +84,19 @@ class PatternAssembler:
 
 # --------------------------------------------------------------------------- SPD factorisation
 def available_spd_backends() -> list[str]:
-    out = []
-    try:
-        import cholespy  # noqa: F401
+    """Installed SPD backends, fastest first.
 
-        out.append("cholmod")
-    except ImportError:
-        pass
+    ``"cvxopt"`` is CHOLMOD's supernodal Cholesky as bundled with cvxopt (symbolic analysis reused across
+    factorisations of one pattern); ``"cholespy"`` is CHOLMOD through cholespy (on this kind of matrix about
+    ten times slower: it does not use the supernodal path); ``"superlu"`` is scipy's SuperLU, always there.
+    """
+    out = []
+    for name, module in (("cvxopt", "cvxopt.cholmod"), ("cholespy", "cholespy")):
+        try:
+            __import__(module)
+        except ImportError:
+            continue
+        out.append(name)
     out.append("superlu")
     return out
 
@@ -129,35 +137,74 @@ class _SuperLUFactor:
 class SPDSolver:
     """Repeated SPD factorisations of matrices sharing one pattern (for Newton loops).
 
-    The SuperLU backend computes its fill-reducing ordering on the first call and reuses it afterwards;
-    CHOLMOD (``cholespy``) redoes its (cheap, supernodal) analysis every time because cholespy does not
-    expose a refactorisation.
+    The symbolic work is done once per pattern: cvxopt's CHOLMOD keeps its symbolic factor and only
+    refactorises numerically; SuperLU keeps its fill-reducing ordering. cholespy redoes everything (it exposes
+    no refactorisation).
 
     Parameters
     ----------
-    backend : {"auto", "cholmod", "superlu"}
+    backend : {"auto", "cvxopt", "cholespy", "superlu"}
+        ``"auto"``: the first of :func:`available_spd_backends`, or ``$NRIC_SPD_BACKEND``.
+    ordering : (n,) int array, optional
+        Fill-reducing permutation to use instead of the backend's own (see :func:`nested_dissection_order`).
     """
 
-    def __init__(self, backend: str = "auto"):
+    def __init__(self, backend: str = "auto", ordering=None):
         self.backend = _default_backend() if backend == "auto" else backend
-        if self.backend not in ("cholmod", "superlu"):
-            raise ValueError(f"backend must be 'auto', 'cholmod' or 'superlu', got {backend!r}")
-        if self.backend == "cholmod" and "cholmod" not in available_spd_backends():
-            raise ImportError("backend 'cholmod' needs cholespy: pip install cholespy (or nric[fast])")
+        if self.backend == "cholmod":  # older spelling
+            self.backend = available_spd_backends()[0] if available_spd_backends()[0] != "superlu" else "superlu"
+        if self.backend not in ("cvxopt", "cholespy", "superlu"):
+            raise ValueError(f"backend must be 'auto', 'cvxopt', 'cholespy' or 'superlu', got {backend!r}")
+        if self.backend not in available_spd_backends():
+            raise ImportError(f"SPD backend {self.backend!r} is not installed (pip install {self.backend})")
+        self.ordering = None if ordering is None else np.asarray(ordering, np.int64)
         self._perm = None
+        self._symbolic = None
         self.n_factorizations = 0
 
     def factorize(self, A: sp.spmatrix):
         """Factorise symmetric ``A`` (both triangles stored); raise :class:`NotPositiveDefiniteError` if not SPD."""
         self.n_factorizations += 1
         A = sp.csr_matrix(A)
-        n = A.shape[0]
-        if self.backend == "cholmod":
-            return _cholmod(A, n)
+        if not np.all(np.isfinite(A.data)):
+            raise NotPositiveDefiniteError("matrix has non-finite entries")
+        if self.backend == "cvxopt":
+            return self._cvxopt(A)
+        if self.backend == "cholespy":
+            return _cholmod(A, A.shape[0])
         return self._superlu(A)
+
+    def _cvxopt(self, A):
+        import cvxopt
+        from cvxopt import cholmod
+
+        n = A.shape[0]
+        lower = sp.tril(A, format="csc")
+        lower.sort_indices()
+        sym = self._symbolic
+        if sym is None or sym[0] != n or not (np.array_equal(sym[1], lower.indptr)
+                                               and np.array_equal(sym[2], lower.indices)):
+            cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(lower.indptr))
+            S = cvxopt.spmatrix(lower.data.astype(np.float64), lower.indices.astype(np.int64), cols, (n, n))
+            cholmod.options["supernodal"] = 2
+            if self.ordering is not None and len(self.ordering) == n:
+                F = cholmod.symbolic(S, p=cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i"))
+            else:
+                F = cholmod.symbolic(S)
+            self._symbolic = sym = (n, lower.indptr.copy(), lower.indices.copy(), S, F)
+        S, F = sym[3], sym[4]
+        S.V = cvxopt.matrix(lower.data.astype(np.float64))
+        cholmod.options["supernodal"] = 2
+        try:
+            cholmod.numeric(S, F)
+        except ArithmeticError as exc:
+            raise NotPositiveDefiniteError(f"CHOLMOD: not positive definite (column {exc})") from None
+        return _CvxoptFactor(F)
 
     def _superlu(self, A):
         n = A.shape[0]
+        if self.ordering is not None and len(self.ordering) == n and self._perm is None:
+            self._perm = self.ordering
         if self._perm is None or len(self._perm) != n:
             lu = _superlu_symmetric(A.tocsc(), "MMD_AT_PLUS_A")
             # perm_c maps original column j to position perm_c[j]; the symmetric reordering that
@@ -169,12 +216,49 @@ class SPDSolver:
         return _SuperLUFactor(_superlu_symmetric(Ap, "NATURAL"), p)
 
 
+@dataclass
+class _CvxoptFactor:
+    factor: object
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        import cvxopt
+        from cvxopt import cholmod
+
+        B = cvxopt.matrix(np.ascontiguousarray(b, dtype=np.float64))
+        cholmod.solve(self.factor, B)
+        return np.array(B).reshape(np.shape(b))
+
+
+def nested_dissection_order(A: sp.spmatrix, groups=None):
+    """Fill-reducing nested-dissection permutation of ``A``'s graph, or ``None`` without pymetis.
+
+    ``groups`` (``(n,)`` ints) lumps unknowns that belong together (all unknowns of one mesh edge across a
+    path, say): METIS then partitions the much smaller quotient graph and each group stays contiguous.
+    """
+    try:
+        import pymetis
+    except ImportError:
+        return None
+    A = sp.csr_matrix(A)
+    n = A.shape[0]
+    groups = np.arange(n) if groups is None else np.asarray(groups, np.int64)
+    n_groups = int(groups.max()) + 1 if n else 0
+    Q = sp.csr_matrix((np.ones(n), (groups, np.arange(n))), shape=(n_groups, n))
+    pattern = sp.csr_matrix((np.ones(A.nnz), A.indices, A.indptr), shape=A.shape)
+    G = (Q @ pattern @ Q.T).tocsr()
+    G.setdiag(0)
+    G.eliminate_zeros()
+    if G.nnz == 0:
+        return np.argsort(groups, kind="stable")
+    perm, _ = pymetis.nested_dissection(pymetis.CSRAdjacency(G.indptr.astype(np.int32), G.indices.astype(np.int32)))
+    rank = np.empty(n_groups, np.int64)
+    rank[np.asarray(perm, np.int64)] = np.arange(n_groups)
+    return np.lexsort((np.arange(n), rank[groups]))
+
+
 def _cholmod(A: sp.csr_matrix, n: int):
     from cholespy import CholeskySolverD, MatrixType
 
-    if not np.all(np.isfinite(A.data)):
-        raise NotPositiveDefiniteError("matrix has non-finite entries")
-    # cholespy reads the lower triangle of CSR? It uses CHOLMOD with stype from the full matrix; pass it whole.
     try:
         with _quiet_c_stderr():  # CHOLMOD prints a warning line on every failed attempt
             solver = CholeskySolverD(

@@ -62,6 +62,7 @@ class NodalPathProblem(PathProblem):
         n = topo.n_vertices
         super().__init__(energy, self.A_gauged, self.B_gauged, n_steps, free,
                          native=lambda Y: Y.reshape(len(Y), n, 3))
+        self.dof_groups = np.tile(free // 3, self.K - 1)  # a vertex's coordinates in all shapes together
 
     def gauged(self, V) -> np.ndarray:
         """``V`` moved rigidly into the gauge."""

@@ -180,6 +180,10 @@ class NRICPathProblem(PathProblem):
         super().__init__(energy, z_start, z_end, n_steps, free_indices(topo))
         self.constraints_op = constraints if (constraints is not None and constraints.n_constraints) else None
         self.m = (self.K - 1) * self.constraints_op.n_constraints if self.constraints_op else 0
+        # Unknowns of one mesh edge (its length and angle in every inner shape) are ordered together by the
+        # nested-dissection ordering of the KKT factorisation.
+        E = topo.n_edges
+        self.dof_groups = np.tile(np.where(self.free < E, self.free, self.free - E), self.K - 1)
         self._jac = None
         self._chess = None
 

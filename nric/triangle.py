@@ -11,9 +11,12 @@ W. Kahan, Miscalculating area and angles of a needle-like triangle (2014): the s
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 __all__ = [
+    "sorted_sides",
+    "area_from_sorted_sides",
     "triangle_area",
     "heron_area",
     "corner_angle",
@@ -24,18 +27,25 @@ __all__ = [
 ]
 
 
-def _sort3(a, b, c):
-    """Return ``(l1, l2, l3)`` with ``l1 >= l2 >= l3`` elementwise (differentiable: a permutation)."""
-    s = torch.stack(torch.broadcast_tensors(a, b, c), dim=-1)
-    s, _ = torch.sort(s, dim=-1, descending=True)
-    return s.unbind(-1)
+def sorted_sides(a, b, c):
+    """``(longest, middle, shortest)`` elementwise, by min/max selections (a sort of size-3 rows is slower)."""
+    hi_ab, lo_ab = torch.maximum(a, b), torch.minimum(a, b)
+    longest = torch.maximum(hi_ab, c)
+    shortest = torch.minimum(lo_ab, c)
+    middle = torch.maximum(lo_ab, torch.minimum(hi_ab, c))
+    return longest, middle, shortest
+
+
+def area_from_sorted_sides(l1, l2, l3):
+    """Kahan's bracketed Heron product for ``l1 >= l2 >= l3``; NaN if the triangle inequality fails."""
+    d = l1 - l2
+    p = (l1 + (l2 + l3)) * (l3 - d) * (l3 + d) * (l1 + (l2 - l3))
+    return 0.25 * torch.sqrt(p)
 
 
 def triangle_area(a, b, c):
     """Area by Kahan's sorted Heron formula: accurate for needles and slivers; NaN if invalid."""
-    l1, l2, l3 = _sort3(a, b, c)
-    p = (l1 + (l2 + l3)) * (l3 - (l1 - l2)) * (l3 + (l1 - l2)) * (l1 + (l2 - l3))
-    return 0.25 * torch.sqrt(p)
+    return area_from_sorted_sides(*sorted_sides(a, b, c))
 
 
 def heron_area(a, b, c):
@@ -78,6 +88,11 @@ def area_gradient(a, b, c, area=None):
     a2, b2, c2 = a * a, b * b, c * c
     inv = 1.0 / (8.0 * area)
     return a * (b2 + c2 - a2) * inv, b * (a2 + c2 - b2) * inv, c * (a2 + b2 - c2) * inv
+
+
+def broadcast_shapes(*shapes) -> torch.Size:
+    """``torch.broadcast_shapes`` without its first-call cost (it imports sympy, about a second)."""
+    return torch.Size(np.broadcast_shapes(*(tuple(s) for s in shapes)))
 
 
 def triangle_inequality_margin(a, b, c):

@@ -45,6 +45,7 @@ import torch
 
 from ..errors import InadmissibleNRICError
 from ..topology import Topology
+from ..triangle import area_from_sorted_sides, broadcast_shapes, sorted_sides
 from .bending import bending_hinge_terms, hinge_edges, hinge_weight_terms
 from .membrane import membrane_face_terms
 
@@ -101,20 +102,12 @@ class _Evaluation:
 def sorted_heron_area(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor):
     """Kahan's sorted Heron area of triangles with sides ``a, b, c``, with the longest and shortest side.
 
-    The same numbers as :func:`nric.triangle.triangle_area` (bit for bit: the sides are ordered by
-    ``min``/``max`` selections instead of a sort, which is several times faster on size-3 rows).
-
     Returns
     -------
     area, longest, shortest : (...) tensors (area NaN for violated triangle inequalities)
     """
-    hi_ab, lo_ab = torch.maximum(a, b), torch.minimum(a, b)
-    longest = torch.maximum(hi_ab, c)
-    shortest = torch.minimum(lo_ab, c)
-    middle = torch.maximum(lo_ab, torch.minimum(hi_ab, c))
-    d = longest - middle
-    p = (longest + (middle + shortest)) * (shortest - d) * (shortest + d) * (longest + (middle - shortest))
-    return 0.25 * torch.sqrt(p), longest, shortest
+    longest, middle, shortest = sorted_sides(a, b, c)
+    return area_from_sorted_sides(longest, middle, shortest), longest, shortest
 
 
 def face_inadmissible(area, longest, shortest, reference: bool) -> torch.Tensor:
@@ -267,7 +260,7 @@ class NRICEnergy:
                     f"got {tuple(z.shape)}"
                 )
         try:
-            torch.broadcast_shapes(z_ref.shape, z_def.shape)
+            broadcast_shapes(z_ref.shape, z_def.shape)
         except RuntimeError:
             raise ValueError(
                 f"z_ref and z_def: batch shapes must broadcast, got {tuple(z_ref.shape)} and {tuple(z_def.shape)}"
@@ -410,7 +403,7 @@ class NRICEnergy:
         if block not in HESSIAN_BLOCKS:
             raise ValueError(f"block: expected one of {HESSIAN_BLOCKS}, got {block!r}")
         z_ref, z_def = self._prepare(z_ref, z_def)
-        shape = torch.broadcast_shapes(z_ref.shape, z_def.shape)
+        shape = broadcast_shapes(z_ref.shape, z_def.shape)
         if len(shape) != 1:
             raise ValueError(
                 f"z_ref, z_def: hessian takes a single pair of shape (2 * n_edges,), got batch shape {shape[:-1]}; "

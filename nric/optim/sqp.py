@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ConvergenceWarning
-from ..linalg import NotPositiveDefiniteError, SPDSolver
+from ..linalg import NotPositiveDefiniteError, PatternAssembler, SPDSolver, nested_dissection_order
 from .problem import SolverResult, SolverStats
 
 __all__ = ["kkt_newton"]
@@ -90,6 +90,7 @@ def kkt_newton(
     lam = _least_squares_multipliers(J, g, spd) if (lam0 is None and m) else (
         np.zeros(m) if lam0 is None else np.array(lam0, dtype=np.float64))
     scale = max(1.0, float(np.abs(g).max(initial=0.0)))
+    system = None  # fixed-pattern assembly of H_L + shift I + rho J^T J, built at the first iteration
     nu = 0.0  # l1 merit penalty
     shift = 0.0
     success, message = False, f"no convergence within {max_iter} iterations"
@@ -109,10 +110,13 @@ def kkt_newton(
             break
         stats.n_iterations += 1
 
-        HL = H - problem.constraint_hessian(x, lam) if m else H
-        JtJ = (J.T @ J).tocsr() if m else None
-        rho = _choose_rho(HL, JtJ, rho_ratio) if m else 0.0
-        factor, shift = _factorize_with_shift(HL, JtJ, rho, shift, spd, stats, max_shift_tries)
+        HC = problem.constraint_hessian(x, lam) if m else None
+        if system is None or not system.matches(H, HC, J):
+            system = _AugmentedSystem(H, HC, J if m else None)
+            if spd.ordering is None:
+                spd.ordering = nested_dissection_order(system.pattern(), getattr(problem, "dof_groups", None))
+        rho = system.choose_rho(H, HC, J, rho_ratio) if m else 0.0
+        factor, shift = _factorize_with_shift(system, H, HC, J, rho, shift, spd, stats, max_shift_tries)
         if factor is None:
             message = "KKT matrix could not be made positive definite on the constraint null space"
             break
@@ -181,28 +185,89 @@ def _eval_trial(problem, x, m, stats):
     return float(f), c
 
 
-def _choose_rho(HL, JtJ, ratio):
-    dh = float(np.abs(HL.diagonal()).mean())
-    dj = float(JtJ.diagonal().mean())
-    if dj <= 0:
-        return 0.0
-    return ratio * max(dh, 1e-12) / dj
+class _AugmentedSystem:
+    """``M = H - HC + rho J^T J + shift I`` assembled on one pattern fixed at construction.
+
+    ``J^T J`` is formed from the products of the entries within each row of ``J`` (a fixed list of pairs),
+    so the pattern never depends on values (a sparse matrix product would drop exact zeros and change it),
+    and the SPD backend can keep its symbolic factorisation across iterations.
+    """
+
+    def __init__(self, H, HC, J):
+        n = H.shape[0]
+        self._H = (H.indptr.copy(), H.indices.copy())
+        self._HC = None if HC is None else (HC.indptr.copy(), HC.indices.copy())
+        self._J = None if J is None else (J.indptr.copy(), J.indices.copy())
+        rows = [_csr_rows(H), ]
+        cols = [H.indices]
+        if HC is not None:
+            rows.append(_csr_rows(HC))
+            cols.append(HC.indices)
+        if J is not None:
+            self._p1, self._p2 = _row_pairs(J.indptr)
+            rows.append(J.indices[self._p1])
+            cols.append(J.indices[self._p2])
+        diag = np.arange(n)
+        rows.append(diag)
+        cols.append(diag)
+        self.assembler = PatternAssembler(np.concatenate(rows), np.concatenate(cols), (n, n))
+        self.n = n
+
+    def matches(self, H, HC, J) -> bool:
+        same = lambda a, ref: (a is None and ref is None) or (  # noqa: E731
+            a is not None and ref is not None and np.array_equal(a.indptr, ref[0]) and np.array_equal(a.indices, ref[1]))
+        return same(H, self._H) and same(HC, self._HC) and same(J, self._J)
+
+    def pattern(self) -> sp.csr_matrix:
+        return self.assembler.csr(np.ones(self.assembler.nnz))
+
+    def choose_rho(self, H, HC, J, ratio) -> float:
+        """``rho`` balancing the mean diagonals of ``H_L`` and ``J^T J``, times ``ratio``."""
+        dh = H.diagonal() - (HC.diagonal() if HC is not None else 0.0)
+        dj = np.asarray(J.multiply(J).sum(axis=0)).ravel()
+        mean_j = float(dj.mean())
+        if mean_j <= 0:
+            return 0.0
+        return ratio * max(float(np.abs(dh).mean()), 1e-12) / mean_j
+
+    def assemble(self, H, HC, J, rho: float, shift: float) -> sp.csr_matrix:
+        parts = [H.data]
+        if HC is not None:
+            parts.append(-HC.data)
+        if J is not None:
+            parts.append(rho * J.data[self._p1] * J.data[self._p2])
+        parts.append(np.full(self.n, shift))
+        return self.assembler.assemble(np.concatenate(parts))
+
+    def mean_abs_diagonal(self, H, HC) -> float:
+        dh = H.diagonal() - (HC.diagonal() if HC is not None else 0.0)
+        return max(float(np.abs(dh).mean()), 1e-12)
 
 
-def _factorize_with_shift(HL, JtJ, rho, shift, spd, stats, max_tries):
-    """Cholesky of ``HL + shift I + rho JtJ``; grow the shift on failure (inertia correction)."""
-    n = HL.shape[0]
-    base = HL + rho * JtJ if JtJ is not None else HL
-    base = base.tocsr()
-    eye = sp.identity(n, format="csr")
-    diag_scale = max(float(np.abs(base.diagonal()).mean()), 1e-12)
+def _csr_rows(A) -> np.ndarray:
+    return np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+
+
+def _row_pairs(indptr):
+    """All ordered pairs ``(p, q)`` of entry positions that share a row of a CSR matrix."""
+    counts = np.diff(indptr)
+    first = np.repeat(np.arange(indptr[-1]), np.repeat(counts, counts))
+    # for entry p in row r, its partners are indptr[r] .. indptr[r+1]-1
+    starts = np.repeat(indptr[:-1], counts * counts)
+    within = np.arange(len(first)) - np.repeat(np.cumsum(counts * counts) - counts * counts, counts * counts)
+    second = starts + within % np.repeat(counts, counts * counts)
+    return first, second
+
+
+def _factorize_with_shift(system, H, HC, J, rho, shift, spd, stats, max_tries):
+    """Cholesky of ``H_L + shift I + rho J^T J``; grow the shift on failure (inertia correction)."""
+    diag_scale = system.mean_abs_diagonal(H, HC)
     # Always try without a shift first; after a shifted step, restart the search from a reduced shift (as
     # interior point codes do) rather than from the smallest one.
     trial = 0.0
     for _ in range(max_tries):
         try:
-            A = base + trial * eye if trial else base
-            factor = spd.factorize(A)
+            factor = spd.factorize(system.assemble(H, HC, J, rho, trial))
             stats.max_shift = max(stats.max_shift, trial)
             return factor, trial
         except NotPositiveDefiniteError:
