@@ -28,11 +28,17 @@ __all__ = [
 
 
 def sorted_sides(a, b, c):
-    """``(longest, middle, shortest)`` elementwise, by min/max selections (a sort of size-3 rows is slower)."""
-    hi_ab, lo_ab = torch.maximum(a, b), torch.minimum(a, b)
-    longest = torch.maximum(hi_ab, c)
-    shortest = torch.minimum(lo_ab, c)
-    middle = torch.maximum(lo_ab, torch.minimum(hi_ab, c))
+    """``(longest, middle, shortest)`` elementwise, by three compare-and-swap steps.
+
+    Each output takes its value (and its derivatives) from exactly one input, also at ties, so first *and*
+    second derivatives are right; ``torch.maximum`` would split the gradient at ties and break the Hessian.
+    """
+    swap = a < b
+    hi, lo = torch.where(swap, b, a), torch.where(swap, a, b)
+    swap = hi < c
+    longest, rest = torch.where(swap, c, hi), torch.where(swap, hi, c)
+    swap = lo < rest
+    middle, shortest = torch.where(swap, rest, lo), torch.where(swap, lo, rest)
     return longest, middle, shortest
 
 

@@ -6,6 +6,8 @@ Energies (all share the :class:`NRICEnergy` interface: batched ``value`` with au
 ShellEnergy        membrane + bending discrete shell energy (NRIC.md §5.1-5.3)
 QuadraticEnergy    weighted squared NRIC differences, a cheap warm-start energy (NRIC.md §5.4)
 shell_energy       one-shot functional form of ShellEnergy (numpy or torch input)
+NodalShellEnergy   the same shell energy as a function of vertex positions (the nodal baseline)
+nodal_shell_energy one-shot functional form of NodalShellEnergy
 
 Pieces
 ------
@@ -17,12 +19,16 @@ membrane_face_terms, bending_hinge_terms, hinge_weight_terms, hinge_edges
 
 from .bending import bending_hinge_terms, hinge_edges, hinge_weight_terms
 from .membrane import membrane_face_terms
+from .nodal import NodalEnergy, NodalShellEnergy, nodal_shell_energy
 from .quadratic import QuadraticEnergy
 from .shell import DEGENERATE_AREA_RATIO, HESSIAN_BLOCKS, EnergyDerivatives, NRICEnergy, ShellEnergy, shell_energy
 
 __all__ = [
     "ShellEnergy",
     "QuadraticEnergy",
+    "NodalEnergy",
+    "NodalShellEnergy",
+    "nodal_shell_energy",
     "shell_energy",
     "NRICEnergy",
     "EnergyDerivatives",

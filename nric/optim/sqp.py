@@ -36,6 +36,8 @@ from .problem import SolverResult, SolverStats
 
 __all__ = ["kkt_newton"]
 
+_ROUNDING = 16 * np.finfo(np.float64).eps  # relative size of a predicted change that rounding can hide
+
 
 def kkt_newton(
     problem,
@@ -92,6 +94,7 @@ def kkt_newton(
     scale = max(1.0, float(np.abs(g).max(initial=0.0)))
     system = None  # fixed-pattern assembly of H_L + shift I + rho J^T J, built at the first iteration
     nu = 0.0  # l1 merit penalty
+    n_rounding_steps = 0
     shift = 0.0
     success, message = False, f"no convergence within {max_iter} iterations"
 
@@ -111,12 +114,13 @@ def kkt_newton(
         stats.n_iterations += 1
 
         HC = problem.constraint_hessian(x, lam) if m else None
-        if system is None or not system.matches(H, HC, J):
-            system = _AugmentedSystem(H, HC, J if m else None)
+        Jm = J if m else None
+        if system is None or not system.matches(H, HC, Jm):
+            system = _AugmentedSystem(H, HC, Jm)
             if spd.ordering is None:
                 spd.ordering = nested_dissection_order(system.pattern(), getattr(problem, "dof_groups", None))
-        rho = system.choose_rho(H, HC, J, rho_ratio) if m else 0.0
-        factor, shift = _factorize_with_shift(system, H, HC, J, rho, shift, spd, stats, max_shift_tries)
+        rho = system.choose_rho(H, HC, Jm, rho_ratio) if m else 0.0
+        factor, shift = _factorize_with_shift(system, H, HC, Jm, rho, shift, spd, stats, max_shift_tries)
         if factor is None:
             message = "KKT matrix could not be made positive definite on the constraint null space"
             break
@@ -130,6 +134,19 @@ def kkt_newton(
         nu = max(nu, 1.1 * float(np.abs(lam_new).max(initial=0.0)) + 1e-8)
         phi = f + nu * c1
         slope = float(g @ dx) - nu * c1
+        at_rounding_level = abs(slope) <= _ROUNDING * max(abs(phi), np.finfo(float).tiny)
+        if at_rounding_level:
+            n_rounding_steps += 1
+            if n_rounding_steps > 3:
+                # Several Newton steps in a row predicted changes below the rounding error of f without
+                # reaching the tolerances: the rest is noise in the evaluation of the gradient.
+                success = viol <= tol_constraint
+                message = (f"stopped at rounding level after {it} iterations (max |grad L| = {opt:.2e}, "
+                           f"max |c| = {viol:.2e})")
+                stats.n_iterations -= 1
+                break
+        else:
+            n_rounding_steps = 0
         if slope >= 0:  # roundoff near the solution: accept the Newton step as is
             slope = -abs(slope)
 
@@ -138,6 +155,9 @@ def kkt_newton(
         f_try, c_try = _eval_trial(problem, x_try, m, stats)
         phi_try = f_try + nu * float(np.abs(c_try).sum())
         if phi_try <= phi + 1e-4 * slope:
+            accepted = True
+        elif at_rounding_level and phi_try <= phi + 8 * _ROUNDING * abs(phi):
+            # f cannot tell the step from no step; the Newton step is still right (it reduces the gradient).
             accepted = True
         elif m and np.isfinite(f_try):
             # Second-order correction: pull the trial point back onto the constraints with the same factor.
