@@ -38,8 +38,8 @@ import torch
 
 from .coords import nric_jacobian, nric_map
 from .errors import ConvergenceWarning
-from .frames import edge_transition_quaternion, face_corner_angles, face_frames
-from .linalg import NotPositiveDefiniteError, PatternAssembler, SPDSolver
+from .frames import edge_transition_quaternion, face_corner_angles, frames_of_faces
+from .linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_order
 from .quaternion import quat_to_matrix
 from .topology import DualTree, Topology
 from .triangle import broadcast_shapes, triangle_area
@@ -265,7 +265,7 @@ def reconstruct_frames(z, topo: Topology, *, seed_face=None, seed_frame=None, se
 
     if seed_frame is None:
         if like is not None:
-            seed_frame = face_frames(like, topo)[..., plan.seeds, :, :]
+            seed_frame = frames_of_faces(like, plan.seed_vertices)
         else:
             seed_frame = canonical_seed_frame(dtype, device).expand(n_comp, 3, 3)
     seed_frame = torch.as_tensor(seed_frame, dtype=dtype, device=device)
@@ -332,7 +332,8 @@ def reconstruct_frames(z, topo: Topology, *, seed_face=None, seed_frame=None, se
     dx = torch.where(last, -torch.ones_like(alpha), torch.cos(alpha))
     dy = torch.where(last, torch.zeros_like(alpha), torch.where(L == 0, 1.0, -1.0).to(dtype) * torch.sin(alpha))
     d_local = torch.stack([dx, dy, torch.zeros_like(alpha)], -1)
-    offsets = lengths[..., plan.place_edge, None] * (step_frames[..., plan.place_step, :, :] @ d_local[..., None])[..., 0]
+    placing_frames = step_frames[..., plan.place_step, :, :]
+    offsets = lengths[..., plan.place_edge, None] * (placing_frames @ d_local[..., None])[..., 0]
     for s in plan.place_slices:  # loop over BFS levels: a vertex hangs from one placed at an earlier level
         if s.stop > s.start:
             X[..., plan.place_vertex[s], :] = X[..., plan.place_from[s], :] + offsets[..., s, :]
@@ -384,11 +385,13 @@ def reconstruction_weights(reference, topo: Topology) -> np.ndarray:
 
 
 class _NormalEquations:
-    """``J_r^T J_r + shift I`` and ``J_r^T r`` for the row-scaled NRIC Jacobian ``J_r = diag(s) J``.
+    """``J_r^T J_r + shift I`` for the row-scaled NRIC Jacobian ``J_r = diag(s) J``, on a fixed pattern.
 
-    The pattern of ``J_r^T J_r`` (every pair of coordinates sharing a residual row) and its scatter map are
-    built once (:class:`nric.linalg.PatternAssembler`) from the structure of :func:`nric.coords.nric_jacobian`,
-    which depends on the topology only; each assembly is then one ``bincount``.
+    The pattern (3x3 blocks of every vertex pair sharing a residual row) and the CSR slot of every per-row
+    outer-product entry are built once from the structure of :func:`nric.coords.nric_jacobian`, which depends
+    on the topology only; each assembly is then one ``bincount``. (Same idea as
+    :class:`nric.linalg.PatternAssembler`, but keyed on vertex blocks, which makes the one-off set-up about
+    three times faster on large meshes.)
     """
 
     def __init__(self, J: sp.csr_matrix, topo: Topology):
@@ -401,10 +404,36 @@ class _NormalEquations:
         self.pos_len = J.indptr[:E, None] + np.arange(6)
         self.pos_ang = J.indptr[E + ie, None] + np.arange(12)
         dof_len, dof_ang = J.indices[self.pos_len], J.indices[self.pos_ang]
-        rows = np.concatenate([np.repeat(dof_len, 6, axis=1).ravel(), np.repeat(dof_ang, 12, axis=1).ravel()])
-        cols = np.concatenate([np.tile(dof_len, (1, 6)).ravel(), np.tile(dof_ang, (1, 12)).ravel()])
-        self.pattern = PatternAssembler(rows, cols, (3 * n, 3 * n))
-        self.diagonal = self.pattern.slots(np.arange(3 * n), np.arange(3 * n))
+        if not (np.all(dof_len % 3 == np.tile(np.arange(3), 2)) and np.all(dof_ang % 3 == np.tile(np.arange(3), 4))):
+            raise AssertionError("unexpected NRIC Jacobian structure (columns in vertex triples)")
+        # Build the pattern on 3x3 vertex blocks (9x fewer keys to sort than coordinate pairs), then place every
+        # coordinate pair of a block in CSR order: entry (3v + i, 3w + j) of block b (block row v, holding
+        # n_b(v) blocks from b_0(v) on) sits at 9 b_0(v) + 3 i n_b(v) + 3 (b - b_0(v)) + j.
+        vert_len, vert_ang = dof_len[:, ::3] // 3, dof_ang[:, ::3] // 3
+        block_row = np.concatenate([np.repeat(vert_len, 2, axis=1).ravel(), np.repeat(vert_ang, 4, axis=1).ravel()])
+        block_col = np.concatenate([np.tile(vert_len, (1, 2)).ravel(), np.tile(vert_ang, (1, 4)).ravel()])
+        keys, block_of_term = np.unique(block_row * n + block_col, return_inverse=True)
+        b_row, b_col = keys // n, keys % n
+        per_row = np.bincount(b_row, minlength=n)
+        b_start = np.concatenate([[0], np.cumsum(per_row)])
+        ij = np.arange(9)
+        i, j = ij // 3, ij % 3
+        v = b_row[block_of_term][:, None]
+        block_slot = (9 * b_start[v] + 3 * i * per_row[v] + 3 * (block_of_term[:, None] - b_start[v]) + j)
+        # Terms come as (row, a, b) vertex pairs; their 3x3 products (a i, b j) must follow the same layout.
+        n_len, n_ang = len(vert_len), len(vert_ang)
+        self.slot_len = block_slot[: 4 * n_len].reshape(n_len, 2, 2, 3, 3).transpose(0, 1, 3, 2, 4).reshape(-1)
+        self.slot_ang = block_slot[4 * n_len:].reshape(n_ang, 4, 4, 3, 3).transpose(0, 1, 3, 2, 4).reshape(-1)
+        self.slots = np.concatenate([self.slot_len, self.slot_ang])
+        self.nnz = 9 * len(keys)
+        self.shape = (3 * n, 3 * n)
+        self.csr_indptr = np.concatenate([[0], np.cumsum(np.repeat(3 * per_row, 3))]).astype(np.int64)
+        all_blocks = np.arange(len(keys))[:, None]
+        v_all = b_row[:, None]
+        all_slots = 9 * b_start[v_all] + 3 * i * per_row[v_all] + 3 * (all_blocks - b_start[v_all]) + j
+        self.csr_indices = np.empty(self.nnz, np.int64)
+        self.csr_indices[all_slots] = 3 * b_col[:, None] + j
+        self.diagonal = None
         self.indptr, self.indices = J.indptr.copy(), J.indices.copy()
 
     def assemble(self, J: sp.csr_matrix, scale_len, scale_ang, shift: float):
@@ -414,9 +443,13 @@ class _NormalEquations:
         g_ang = J.data[self.pos_ang] * scale_ang[:, None]
         values = np.concatenate([(g_len[:, :, None] * g_len[:, None, :]).ravel(),
                                  (g_ang[:, :, None] * g_ang[:, None, :]).ravel()])
-        data = self.pattern.values(values)
-        data[self.diagonal] += shift
-        return self.pattern.csr(data)
+        data = np.bincount(self.slots, weights=values, minlength=self.nnz)
+        H = sp.csr_matrix((data, self.csr_indices, self.csr_indptr), shape=self.shape)
+        if self.diagonal is None:
+            rows = np.repeat(np.arange(self.shape[0]), np.diff(self.csr_indptr))
+            self.diagonal = np.flatnonzero(rows == self.csr_indices)
+        H.data[self.diagonal] += shift
+        return H
 
     def mean_diagonal(self, H) -> float:
         return float(H.data[self.diagonal].mean())
@@ -433,7 +466,9 @@ class _StepSolver:
     """
 
     def __init__(self, backend: str, reuse, pcg_rtol: float = 1e-10, pcg_maxiter: int = 30):
-        self.spd = SPDSolver(backend)
+        self.backend = backend
+        self.spd = SPDSolver(backend)  # validates the backend name at once; replaced once the pattern is known
+        self.ordered = False
         self.reuse = reuse
         self.pcg_rtol, self.pcg_maxiter = pcg_rtol, pcg_maxiter
         self.factor = None
@@ -449,6 +484,12 @@ class _StepSolver:
         return self.reuse is True or self.factor_seconds > self.pcg_maxiter * self.solve_seconds
 
     def solve(self, H: sp.csr_matrix, diagonal: np.ndarray, shift: float, rhs: np.ndarray) -> np.ndarray:
+        if not self.ordered:
+            # Nested dissection of the vertex graph (3 unknowns per vertex stay together) when pymetis is
+            # there: about half the fill of the backends' own orderings on mesh matrices.
+            groups = np.repeat(np.arange(H.shape[0] // 3), 3)
+            self.spd = SPDSolver(self.backend, ordering=nested_dissection_order(H, groups=groups))
+            self.ordered = True
         unshifted = H.data[diagonal]
         if self._worth_reusing():
             H.data[diagonal] = unshifted + self.boost * shift
@@ -521,9 +562,10 @@ def reconstruct_least_squares(z, topo: Topology, *, like=None, V0=None, weights=
         Shift of ``J^T J``, relative to its mean diagonal, that fixes the rigid motion.
     align : bool
         Rigidly align the result to ``like`` when ``like`` is given (each connected component separately).
-    solver : {"auto", "cholmod", "superlu"}
-        Backend of :class:`nric.linalg.SPDSolver`: CHOLMOD (``cholespy``) when installed ("auto"), or SciPy's
-        SuperLU, whose fill-reducing ordering is computed once and reused across iterations.
+    solver : {"auto", "cvxopt", "cholespy", "superlu"}
+        Backend of :class:`nric.linalg.SPDSolver` ("auto": the fastest installed; "superlu" is SciPy's and
+        always there). The fill-reducing ordering (nested dissection when pymetis is installed) and the
+        backend's symbolic analysis are computed once and reused across iterations.
     reuse_factorization : bool or None
         Solve later Gauss-Newton systems by conjugate gradients preconditioned with the last factorisation,
         refactorising only when that stalls (much faster on large meshes). ``None`` (default) does so only when
