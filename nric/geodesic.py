@@ -265,7 +265,7 @@ def interpolate(
         success, message, iters, nfac, solver_name, sres = rec_ok, (
             "linear blend reconstructed by least squares" if rec_ok else
             "least-squares reconstruction did not converge for some blends"), 0, 0, None, None
-        Z_report = to_nric(frames, topo)
+        Z_report = Z  # the blend itself, so its integrability violation is reported
     elif method == "geodesic":
         from .integrability import Integrability
         from .path import NRICPathProblem

@@ -11,8 +11,8 @@ space of ``J`` and ``rho`` is large enough), and the multipliers solve the Schur
 
     (J M^-1 J^T) lam+ = -c + J M^-1 (g + rho J^T c),
 
-whose matrix has eigenvalues ``s / (1 + rho s)``, all close to ``1 / rho``: preconditioned CG converges in a
-handful of iterations, each costing one pair of triangular solves with the factor of ``M``. A failed Cholesky
+whose matrix has eigenvalues ``s / (1 + rho s)``, all close to ``1 / rho``: preconditioned MINRES converges
+in a handful of iterations, each costing one pair of triangular solves with the factor of ``M``. A failed Cholesky
 factorisation is the inertia test: ``delta`` grows until it succeeds (capped). Steps are globalised by an
 ``l1`` merit line search with one second-order correction against the Maratos effect.
 
@@ -36,6 +36,7 @@ from .problem import SolverResult, SolverStats
 
 __all__ = ["kkt_newton"]
 
+_MULTIPLIER_DAMPING = 1e-4  # relative to the mean diagonal of J J^T, see _MultiplierProjector
 _ROUNDING = 16 * np.finfo(np.float64).eps  # relative size of a predicted change that rounding can hide
 
 
@@ -45,9 +46,9 @@ def kkt_newton(
     lam0=None,
     *,
     tol_constraint: float = 1e-11,
-    tol_optimality: float = 1e-9,
+    tol_optimality: float = 1e-8,
     max_iter: int = 100,
-    rho_ratio: float = 1e3,
+    rho_ratio: float = 1e4,
     max_shift_tries: int = 30,
     spd_backend: str = "auto",
     callback=None,
@@ -89,7 +90,10 @@ def kkt_newton(
         c, J = problem.constraints(x, 1)
     else:
         c, J = np.zeros(0), sp.csr_matrix((0, len(x)))
-    lam = _least_squares_multipliers(J, g, spd) if (lam0 is None and m) else (
+    projector = _MultiplierProjector(spd.backend) if m else None
+    if m:
+        projector.update(J)
+    lam = projector.least_squares(J, g) if (lam0 is None and m) else (
         np.zeros(m) if lam0 is None else np.array(lam0, dtype=np.float64))
     scale = max(1.0, float(np.abs(g).max(initial=0.0)))
     system = None  # fixed-pattern assembly of H_L + shift I + rho J^T J, built at the first iteration
@@ -113,25 +117,28 @@ def kkt_newton(
             break
         stats.n_iterations += 1
 
-        HC = problem.constraint_hessian(x, lam) if m else None
+        # Redundant constraints (closed surfaces have six per shape) leave part of lam undetermined; that part
+        # does not change grad L but would change the Hessian of L, so the Hessian uses the minimum-norm lam.
+        HC = problem.constraint_hessian(x, projector.project(J, lam)) if m else None
         Jm = J if m else None
         if system is None or not system.matches(H, HC, Jm):
             system = _AugmentedSystem(H, HC, Jm)
             if spd.ordering is None:
                 spd.ordering = nested_dissection_order(system.pattern(), getattr(problem, "dof_groups", None))
         rho = system.choose_rho(H, HC, Jm, rho_ratio) if m else 0.0
-        factor, shift = _factorize_with_shift(system, H, HC, Jm, rho, shift, spd, stats, max_shift_tries)
+        factor, shift, rho = _factorize_with_shift(system, H, HC, Jm, rho, shift, spd, stats, max_shift_tries)
         if factor is None:
             message = "KKT matrix could not be made positive definite on the constraint null space"
             break
 
-        def kkt_solve(rhs_g, rhs_c, lam_start):
-            return _solve_kkt(factor, J, rho, rhs_g, rhs_c, lam_start)
+        def kkt_solve(rhs_g, rhs_c, lam_start, rtol=0.0):
+            return _solve_kkt(factor, J, rho, rhs_g, rhs_c, lam_start, stats=stats, rtol=rtol)
 
-        dx, lam_new = kkt_solve(g, c, lam)
+        dx, lam_new = kkt_solve(g, c, lam, rtol=min(1e-3, max(viol, opt / scale) ** 1.0) if m else 0.0)
         # l1 merit: penalty above the multipliers' size makes dx a descent direction.
         c1 = float(np.abs(c).sum())
-        nu = max(nu, 1.1 * float(np.abs(lam_new).max(initial=0.0)) + 1e-8)
+        lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
+        nu = max(nu, 1.1 * lam_size + 1e-8)
         phi = f + nu * c1
         slope = float(g @ dx) - nu * c1
         at_rounding_level = abs(slope) <= _ROUNDING * max(abs(phi), np.finfo(float).tiny)
@@ -183,6 +190,7 @@ def kkt_newton(
         stats.n_hessian_evaluations += 1
         if m:
             c, J = problem.constraints(x, 1)
+            projector.update(J)
 
     viol = float(np.abs(c).max(initial=0.0))
     opt = float(np.abs(g - J.T @ lam).max(initial=0.0)) if m else float(np.abs(g).max(initial=0.0))
@@ -279,67 +287,94 @@ def _row_pairs(indptr):
     return first, second
 
 
-def _factorize_with_shift(system, H, HC, J, rho, shift, spd, stats, max_tries):
-    """Cholesky of ``H_L + shift I + rho J^T J``; grow the shift on failure (inertia correction)."""
+def _factorize_with_shift(system, H, HC, J, rho, shift, spd, stats, max_tries, rho_growth=(100.0, 100.0)):
+    """Cholesky of ``H_L + shift I + rho J^T J``; on failure grow ``rho``, then the shift.
+
+    A failure with a modest ``rho`` often only means that ``rho J^T J`` does not yet outweigh negative
+    curvature of ``H_L`` across nearly redundant constraint directions: a larger ``rho`` fixes that without
+    biasing the step. Only if that is not enough is ``H_L`` shifted (inertia correction). Returns
+    ``(factor, shift, rho)``; ``factor`` is None if nothing worked.
+    """
     diag_scale = system.mean_abs_diagonal(H, HC)
-    # Always try without a shift first; after a shifted step, restart the search from a reduced shift (as
-    # interior point codes do) rather than from the smallest one.
-    trial = 0.0
+    attempts = [(rho * g, 0.0) for g in np.cumprod((1.0,) + tuple(rho_growth))] if J is not None else [(rho, 0.0)]
+    rho_last = attempts[-1][0]
+    for rho_try, _ in attempts:
+        try:
+            factor = spd.factorize(system.assemble(H, HC, J, rho_try, 0.0))
+            return factor, 0.0, rho_try
+        except NotPositiveDefiniteError:
+            pass
+    # Restart the shift search from a reduced previous shift (as interior point codes do).
+    trial = max(1e-8 * diag_scale, shift / 3.0)
     for _ in range(max_tries):
         try:
-            factor = spd.factorize(system.assemble(H, HC, J, rho, trial))
+            factor = spd.factorize(system.assemble(H, HC, J, rho_last, trial))
             stats.max_shift = max(stats.max_shift, trial)
-            return factor, trial
+            return factor, trial, rho_last
         except NotPositiveDefiniteError:
-            if trial == 0.0:
-                trial = max(1e-8 * diag_scale, shift / 3.0)
-            else:
-                trial *= 8.0
-    return None, trial
+            trial *= 8.0
+    return None, trial, rho_last
 
 
-def _solve_kkt(factor, J, rho, g, c, lam_start, rtol=1e-13, max_cg=200):
-    """Exact KKT step via the SPD factor and CG on the multiplier Schur complement."""
+def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60):
+    """Newton step on the KKT system from the factor of ``M = H_L + shift I + rho J^T J``.
+
+    The first solve gives the stabilised step ``dx = -M^-1 (g - J^T lam + rho J^T c)``,
+    ``lam+ = lam - rho (c + J dx)``: the KKT step with ``-(1/rho) I`` in the constraint block, exact up to a
+    relative error ``1 / (rho s^2)`` along a constraint direction of singular value ``s``. Nearly redundant
+    constraint directions (closed surfaces have six per shape, ``s`` near zero) converge slowly with that
+    alone, so MINRES on the Schur complement ``J M^-1 J^T`` then refines ``lam+`` to relative residual
+    ``rtol`` (inexact Newton: loose far from the solution, tight near it). MINRES, not CG: with redundant
+    constraints the Schur complement is singular and the linearised constraints slightly inconsistent, where
+    MINRES converges to the least-squares solution and CG would diverge.
+    """
     if J.shape[0] == 0:
         return -factor.solve(g), np.zeros(0)
     base = g + rho * (J.T @ c)
-    Mb = factor.solve(base)
-    r_target = -c + J @ Mb
+    dx = -factor.solve(base - J.T @ lam)
+    lam = lam - rho * (c + J @ dx)
+    n_solves = 1
+    if rtol > 0:
+        from scipy.sparse.linalg import LinearOperator, minres
 
-    def S(v):
-        return J @ factor.solve(J.T @ v)
+        m = J.shape[0]
+        r_target = -c + J @ factor.solve(base)
+        counter = [0]
 
-    lam = np.array(lam_start, dtype=np.float64)
-    r = r_target - S(lam)
-    precond = rho if rho > 0 else 1.0
-    z = precond * r
-    p = z.copy()
-    rz = float(r @ z)
-    norm0 = max(float(np.linalg.norm(r_target)), 1e-300)
-    for _ in range(max_cg):
-        if np.linalg.norm(r) <= rtol * norm0:
-            break
-        Sp = S(p)
-        pSp = float(p @ Sp)
-        if pSp <= 0:
-            break
-        a = rz / pSp
-        lam += a * p
-        r -= a * Sp
-        z = precond * r
-        rz_new = float(r @ z)
-        p = z + (rz_new / rz) * p
-        rz = rz_new
-    dx = factor.solve(J.T @ lam - base)
+        def count(_):
+            counter[0] += 1
+
+        S = LinearOperator((m, m), matvec=lambda v: J @ factor.solve(J.T @ v), dtype=np.float64)
+        P = LinearOperator((m, m), matvec=lambda v: rho * v, dtype=np.float64)
+        lam, _ = minres(S, r_target, x0=lam, rtol=rtol, maxiter=max_iter, M=P, callback=count)
+        dx = factor.solve(J.T @ lam - base)
+        n_solves += 2 + counter[0]
+    if stats is not None:
+        stats.n_inner_iterations += n_solves
     return dx, lam
 
 
-def _least_squares_multipliers(J, g, spd):
-    """``argmin |J^T lam - g|``: the multipliers that best explain the start gradient."""
-    JJt = (J @ J.T).tocsr()
-    d = max(float(JJt.diagonal().mean()), 1e-300)
-    try:
-        fac = SPDSolver(spd.backend).factorize(JJt + 1e-10 * d * sp.identity(JJt.shape[0], format="csr"))
-    except NotPositiveDefiniteError:
-        return np.zeros(J.shape[0])
-    return fac.solve(J @ g)
+class _MultiplierProjector:
+    """Minimum-norm multipliers through one factorisation of ``J J^T + eps I`` per Jacobian.
+
+    ``eps`` is ``1e-8`` of the mean diagonal: small enough to leave the well-determined part of the
+    multipliers accurate to about ``1e-8 / sigma_min^2`` (only the Hessian of L uses them), large enough that
+    rounding in ``J v`` along the null space of ``J^T`` is not amplified.
+    """
+
+    def __init__(self, backend):
+        self.spd = SPDSolver(backend)
+        self.factor = None
+
+    def update(self, J):
+        JJt = (J @ J.T).tocsr()
+        d = max(float(JJt.diagonal().mean()), 1e-300)
+        self.factor = self.spd.factorize(JJt + _MULTIPLIER_DAMPING * d * sp.identity(JJt.shape[0], format="csr"))
+
+    def least_squares(self, J, g):
+        """``argmin |J^T lam - g|`` of minimum norm."""
+        return self.factor.solve(J @ g)
+
+    def project(self, J, lam):
+        """The minimum-norm multipliers with the same ``J^T lam``."""
+        return self.factor.solve(J @ (J.T @ lam))
