@@ -14,6 +14,7 @@ import shutil
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 from .main import UserError, add_command, configure_torch_threads
@@ -112,6 +113,7 @@ def handle_interpolate(args) -> int:
     _check_output_folder(args.out, inputs, args.force)
     configure_torch_threads()
 
+    from nric.errors import ConvergenceWarning
     from nric.geodesic import interpolate
     from nric.io import atomic_write, check_output_path, load_mesh, save_mesh
     from nric.topology import check_same_connectivity
@@ -126,11 +128,16 @@ def handle_interpolate(args) -> int:
     label = args.method if args.method != "geodesic" else f"geodesic/{solver}"
     progress = _Progress(not args.no_progress and log.getEffectiveLevel() <= logging.INFO, label)
     try:
-        result = interpolate(A, B, F_a, args.steps, method=args.method, solver=solver, start=args.start,
-                             bending_weight=args.bending_weight, mu=args.mu, lam=args.lam, tol=args.tol,
-                             max_iter=args.max_iter, progress=progress)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            result = interpolate(A, B, F_a, args.steps, method=args.method, solver=solver, start=args.start,
+                                 bending_weight=args.bending_weight, mu=args.mu, lam=args.lam, tol=args.tol,
+                                 max_iter=args.max_iter, progress=progress)
     finally:
         progress.close()
+    for w in caught:  # the failure is reported below; other warnings go to the log
+        if not issubclass(w.category, ConvergenceWarning):
+            log.warning("%s", w.message)
 
     report = result.report()
     report["inputs"] = [str(args.mesh_a), str(args.mesh_b)]

@@ -286,13 +286,34 @@ def interpolate(
             iters, nfac = sres.stats.n_iterations, sres.stats.n_factorizations
         Z = problem.path(x).numpy()
         t_opt = time.perf_counter()
-        frames, rec_ok = _reconstruct_path(Z, topo, A, B)
-        t_rec = time.perf_counter()
         solver_name = solver
-        Z_report = Z
-        if not rec_ok:
-            success = False
-            message += "; some shapes could not be reconstructed exactly"
+        if topo.simply_connected:
+            frames, rec_ok = _reconstruct_path(Z, topo, A, B)
+            Z_report = Z
+            if not rec_ok:
+                success = False
+                message += "; some shapes could not be reconstructed exactly"
+        else:
+            # Vertex integrability does not make NRIC a mesh's on annuli or tori (the holonomy around their
+            # loops is free), so the NRIC geodesic is only a start: reconstruct it by least squares and finish
+            # with the nodal solver, which is exact for every topology and converges fast from there.
+            from .nodal_path import solve_nodal_geodesic
+
+            warnings.warn("interpolate: the mesh is not simply connected (genus "
+                          f"{topo.genus}, {topo.n_boundary_loops} boundary loops); the NRIC geodesic is refined "
+                          "in vertex positions", UserWarning, stacklevel=2)
+            start_frames, _ = _reconstruct_path(Z, topo, A, B, force_lsq=True)
+            frames_raw, sres2 = solve_nodal_geodesic(topo, A, B, n_steps, bending_weight=bending_weight, mu=mu,
+                                                     lam=lam, tol=tol, max_iter=max_iter, spd_backend=spd_backend,
+                                                     callback=callback, start=start_frames)
+            frames, rec_ok = place_frames(frames_raw, A, B), True
+            Z_report = to_nric(frames, topo)
+            success = success and sres2.success
+            message = f"NRIC: {message}; refined in positions (not simply connected): {sres2.message}"
+            iters += sres2.stats.n_iterations
+            nfac += sres2.stats.n_factorizations
+            solver_name = f"{solver}+nodal"
+        t_rec = time.perf_counter()
     else:  # nodal
         from .nodal_path import solve_nodal_geodesic
 

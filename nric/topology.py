@@ -527,6 +527,16 @@ class Topology:
             level_offsets=_frozen(np.asarray(offsets, np.int64)),
         )
 
+    @property
+    def simply_connected(self) -> bool:
+        """Every component is a disc or a sphere (genus 0, at most one boundary loop).
+
+        Only then do the vertex integrability conditions make an NRIC vector a mesh's: on an annulus or a torus
+        the holonomy around the non-contractible loops must vanish too, which no vertex condition sees.
+        """
+        loops = np.bincount(self._boundary_loop_components, minlength=self.n_components)
+        return bool(np.all(self.component_genus == 0) and np.all(loops <= 1))
+
     # ------------------------------------------------------------------ comparisons
     def same_connectivity(self, other: "Topology") -> bool:
         return self.n_vertices == other.n_vertices and np.array_equal(self.faces, other.faces)
@@ -545,6 +555,7 @@ class Topology:
             "genus": self.genus,
             "component_genus": self.component_genus.tolist(),
             "closed": bool(not self.is_boundary_edge.any()),
+            "simply_connected": self.simply_connected,
             "manifold": True,
             "consistently_oriented": True,
         }

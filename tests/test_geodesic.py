@@ -108,11 +108,20 @@ def _rigidly_aligned(X, Y):
 def test_procedural_pairs(name):
     V, F = procedural_meshes()[name]
     B = shapes.twist(V, 0.4) if name != "two_components" else V * np.array([1.0, 1.2, 0.9])
-    res = interpolate(V, B, F, 4)
+    simply_connected = Topology.from_faces(F).simply_connected
+    assert simply_connected == (name == "two_components")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = interpolate(V, B, F, 4)
+    # Annuli and tori need more than vertex integrability: the NRIC path is refined in positions, with a warning.
+    assert any("not simply connected" in str(w.message) for w in caught) == (not simply_connected)
+    assert res.solver == ("kkt" if simply_connected else "kkt+nodal")
     assert res.success, res.message
     assert res.max_integrability_violation <= 1e-9
     lin = interpolate(V, B, F, 4, method="linear")
     assert res.path_energy <= lin.path_energy * (1 + 1e-12)
+    nod = interpolate(V, B, F, 4, method="nodal")
+    assert res.path_energy == pytest.approx(nod.path_energy, rel=1e-9)
 
 
 def test_mesh_without_interior_vertices_is_unconstrained():

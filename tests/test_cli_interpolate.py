@@ -1,0 +1,121 @@
+"""``nric interpolate``: frames, report, safety of the output folder, user errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_cli import PLATE_A, PLATE_B, assert_one_line_error, run
+
+from nric.geodesic import path_energy
+from nric.io import load_mesh, save_mesh
+from nric.topology import Topology
+
+
+def test_writes_frames_and_report(tmp_path, capsys):
+    out = tmp_path / "plate"
+    code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "--steps", 4, "--out", out)
+    assert code == 0, err
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [f"frame_{k:03d}.ply" for k in range(5)] + ["report.json"]
+    report = json.loads((out / "report.json").read_text())
+    for key in ("method", "solver", "n_steps", "n_vertices", "n_edges", "n_faces", "path_energy", "step_energies",
+                "max_integrability_violation", "iterations", "n_factorizations", "wall_time_s", "success",
+                "message"):
+        assert key in report
+    assert report["success"] and report["n_steps"] == 4 and report["method"] == "geodesic"
+    assert {"setup", "optimisation", "reconstruction"} <= set(report["wall_time_s"])
+    # The path energy recomputed from the written frames agrees with the report.
+    frames = [load_mesh(out / f"frame_{k:03d}.ply") for k in range(5)]
+    V = np.stack([f[0] for f in frames])
+    E, w = path_energy(V, Topology.from_faces(frames[0][1]))
+    assert E == pytest.approx(report["path_energy"], rel=1e-10)
+    A, _ = load_mesh(PLATE_A)
+    B, _ = load_mesh(PLATE_B)
+    assert np.array_equal(V[0], A) and np.array_equal(V[-1], B)
+    assert "iteration" in err  # progress display on stderr
+
+
+@pytest.mark.parametrize("method", ["linear", "nodal"])
+def test_other_methods_and_obj(tmp_path, capsys, method):
+    out = tmp_path / method
+    code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "--steps", 2, "--out", out, "--method", method,
+                       "--format", "obj", "--no-progress", "--report", tmp_path / f"{method}.json")
+    assert code == 0, err
+    assert sorted(p.name for p in out.iterdir()) == [f"frame_{k:03d}.obj" for k in range(3)]
+    assert json.loads((tmp_path / f"{method}.json").read_text())["method"] == method
+
+
+def test_refuses_non_empty_folder_unless_forced(tmp_path, capsys):
+    out = tmp_path / "busy"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "--steps", 2, "--out", out)
+    assert_one_line_error(code, err, "not empty", "--force")
+    assert (out / "keep.txt").read_text() == "mine"
+    code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "--steps", 2, "--out", out, "--force",
+                       "--no-progress")
+    assert code == 0, err
+    assert not (out / "keep.txt").exists() and (out / "frame_002.ply").exists()
+
+
+def test_never_replaces_a_folder_holding_an_input(tmp_path, capsys):
+    folder = tmp_path / "inputs"
+    folder.mkdir()
+    a, b = folder / "a.ply", folder / "b.ply"
+    for src, dst in ((PLATE_A, a), (PLATE_B, b)):
+        V, F = load_mesh(src)
+        save_mesh(dst, V, F)
+    code, _, err = run(capsys, "interpolate", a, b, "--steps", 2, "--out", folder, "--force")
+    assert_one_line_error(code, err, "input")
+    assert a.exists() and b.exists()
+
+
+def test_failed_run_leaves_nothing(tmp_path, capsys, monkeypatch):
+    import nric.geodesic
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("solver exploded")
+
+    monkeypatch.setattr(nric.geodesic, "interpolate", boom)
+    out = tmp_path / "never"
+    with pytest.raises(RuntimeError):
+        run(capsys, "interpolate", PLATE_A, PLATE_B, "--steps", 2, "--out", out)
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--steps", "0"], "--steps"),
+    (["--steps", "2", "--bending-weight", "-1"], "bending-weight"),
+    (["--steps", "2", "--tol", "0"], "--tol"),
+])
+def test_bad_arguments(tmp_path, capsys, argv, fragment):
+    code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "--out", tmp_path / "o", *argv)
+    assert_one_line_error(code, err, fragment)
+
+
+def test_user_errors(tmp_path, capsys):
+    from conftest import SHARED_DATA
+
+    code, _, err = run(capsys, "interpolate", tmp_path / "missing.ply", PLATE_B, "--steps", 2, "--out", tmp_path / "o")
+    assert_one_line_error(code, err, "missing.ply")
+    src, trg = SHARED_DATA / "mismatch" / "octa_src_small.ply", SHARED_DATA / "mismatch" / "octa_trg_small.ply"
+    if src.exists():
+        code, _, err = run(capsys, "interpolate", src, trg, "--steps", 2, "--out", tmp_path / "o")
+        assert_one_line_error(code, err, "connectivity")
+    bad = tmp_path / "nonmanifold.obj"
+    bad.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nv 0 -1 0\n"
+                   "f 1 2 3\nf 2 1 4\nf 1 2 5\n")
+    code, _, err = run(capsys, "interpolate", bad, bad, "--steps", 2, "--out", tmp_path / "o")
+    assert_one_line_error(code, err, "non-manifold")
+    assert not (tmp_path / "o").exists()
+
+
+def test_not_converged_exit_code_one(tmp_path, capsys):
+    out = tmp_path / "o"
+    code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "--steps", 4, "--out", out, "--max-iter", 1,
+                       "--no-progress")
+    assert code == 1
+    report = json.loads((out / "report.json").read_text())
+    assert report["success"] is False and report["message"]
