@@ -50,7 +50,6 @@ import scipy.sparse as sp
 import torch
 
 from .topology import Topology
-from .triangle import broadcast_shapes
 
 __all__ = [
     "length_hessians",

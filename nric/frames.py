@@ -38,9 +38,10 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from .rotations import corner_angle_derivatives as _corner_angle_derivatives
 from .quaternion import qmul, qx_half, qz_half
 from .topology import Topology
-from .triangle import corner_angle, triangle_area
+from .triangle import corner_angle
 
 __all__ = [
     "face_frames",
@@ -132,55 +133,12 @@ def face_corner_angles(lengths: torch.Tensor, topo: Topology, *, nan_to_zero: bo
 
 
 def corner_angle_derivatives(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor):
-    """Closed-form first and second derivatives of the corner angle ``gamma`` opposite ``c``.
+    """First and second derivatives ``(grad (..., 3), hess (..., 3, 3))`` of the angle opposite ``c``.
 
-    With ``D = 4 A = sqrt(2a^2b^2 + 2a^2c^2 + 2b^2c^2 - a^4 - b^4 - c^4)`` (``A`` by Kahan's sorted Heron),
-
-    * ``gamma_a = -(a^2 - b^2 + c^2) / (a D)``, ``gamma_b = -(b^2 - a^2 + c^2) / (b D)``, ``gamma_c = 2c / D``;
-    * ``gamma_aa = -2/D + (a^2 - b^2 + c^2)/(a^2 D) + 2 (a^2 - b^2 + c^2)(b^2 + c^2 - a^2) / D^3`` (and
-      ``gamma_bb`` with ``a`` and ``b`` swapped), ``gamma_cc = 2/D - 4c^2 (a^2 + b^2 - c^2) / D^3``,
-      ``gamma_ab = 8abc^2 / D^3``, ``gamma_ac = -4ac (b^2 + c^2 - a^2) / D^3``,
-      ``gamma_bc = -4bc (a^2 + c^2 - b^2) / D^3``.
-
-    Parameters
-    ----------
-    a, b, c : (...) float tensors (broadcastable)
-        ``a, b`` adjacent to the corner, ``c`` opposite.
-
-    Returns
-    -------
-    grad : (..., 3) tensor
-        ``(gamma_a, gamma_b, gamma_c)``.
-    hess : (..., 3, 3) tensor
-        Symmetric second derivatives in the order ``(a, b, c)``.
-
-    Differentiable torch expressions; NaN for invalid triangles.
+    The closed forms of NRIC.md §2.1 live in :func:`nric.rotations.corner_angle_derivatives`; this is that
+    function at ``order=2``, the form the edge transitions need.
     """
-    a, b, c = torch.broadcast_tensors(a, b, c)
-    D = 4.0 * triangle_area(a, b, c)
-    a2, b2, c2 = a * a, b * b, c * c
-    s_a = a2 - b2 + c2  # 2ac cos(beta), beta the angle opposite b
-    s_b = b2 - a2 + c2
-    s_c = a2 + b2 - c2
-    s_bc_a = b2 + c2 - a2
-    inv_D = 1.0 / D
-    inv_D3 = inv_D * inv_D * inv_D
-    grad = torch.stack([-s_a / a * inv_D, -s_b / b * inv_D, 2.0 * c * inv_D], dim=-1)
-    g_aa = -2.0 * inv_D + s_a / a2 * inv_D + 2.0 * s_a * s_bc_a * inv_D3
-    g_bb = -2.0 * inv_D + s_b / b2 * inv_D + 2.0 * s_b * (a2 + c2 - b2) * inv_D3
-    g_cc = 2.0 * inv_D - 4.0 * c2 * s_c * inv_D3
-    g_ab = 8.0 * a * b * c2 * inv_D3
-    g_ac = -4.0 * a * c * s_bc_a * inv_D3
-    g_bc = -4.0 * b * c * (a2 + c2 - b2) * inv_D3
-    hess = torch.stack(
-        [
-            torch.stack([g_aa, g_ab, g_ac], -1),
-            torch.stack([g_ab, g_bb, g_bc], -1),
-            torch.stack([g_ac, g_bc, g_cc], -1),
-        ],
-        dim=-2,
-    )
-    return grad, hess
+    return _corner_angle_derivatives(a, b, c, order=2)
 
 
 # --------------------------------------------------------------------------- per-edge index tables

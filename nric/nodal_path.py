@@ -11,7 +11,6 @@ nothing, and the energy is unchanged.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 from .path import PathProblem
 from .topology import Topology

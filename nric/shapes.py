@@ -88,7 +88,7 @@ def cylinder(n_around: int = 16, n_along: int = 8, radius: float = 1.0, length: 
 def torus(n_major: int = 24, n_minor: int = 12, major: float = 1.0, minor: float = 0.35):
     """Closed torus of genus 1."""
     V, F = grid(n_major, n_minor, width=1.0, height=1.0)
-    cols, rows = n_major + 1, n_minor + 1
+    cols = n_major + 1
     idx = np.arange(len(V))
     col, row = idx % cols % n_major, idx // cols % n_minor
     F = (row * n_major + col)[F]

@@ -143,7 +143,7 @@ def test_one_step_returns_the_ends(plate121):
 def test_identical_ends_give_zero_energy(plate121):
     A, _, F = plate121
     res = interpolate(A, A, F, 3)
-    assert res.success and res.path_energy == pytest.approx(0.0, abs=1e-20)
+    assert res.success and res.path_energy == pytest.approx(0.0, abs=1e-13)  # rounding of the output meshes
 
 
 def test_start_paths(plate121):
