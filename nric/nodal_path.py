@@ -61,7 +61,8 @@ class NodalPathProblem(PathProblem):
         n = topo.n_vertices
         super().__init__(energy, self.A_gauged, self.B_gauged, n_steps, free,
                          native=lambda Y: Y.reshape(len(Y), n, 3))
-        self.dof_groups = np.tile(free // 3, self.K - 1)  # a vertex's coordinates in all shapes together
+        # a vertex's coordinates in one shape stay together in the fill-reducing ordering
+        self.dof_groups = (np.arange(self.K - 1)[:, None] * n + (free // 3)[None, :]).reshape(-1)
 
     def gauged(self, V) -> np.ndarray:
         """``V`` moved rigidly into the gauge."""

@@ -180,10 +180,12 @@ class NRICPathProblem(PathProblem):
         super().__init__(energy, z_start, z_end, n_steps, free_indices(topo))
         self.constraints_op = constraints if (constraints is not None and constraints.n_constraints) else None
         self.m = (self.K - 1) * self.constraints_op.n_constraints if self.constraints_op else 0
-        # Unknowns of one mesh edge (its length and angle in every inner shape) are ordered together by the
-        # nested-dissection ordering of the KKT factorisation.
+        # The length and angle of one edge in one shape are ordered together by the nested-dissection ordering
+        # of the KKT factorisation (METIS on that quotient graph: a few times faster factorisations than
+        # CHOLMOD's own ordering, at a fraction of the cost of METIS on every unknown).
         E = topo.n_edges
-        self.dof_groups = np.tile(np.where(self.free < E, self.free, self.free - E), self.K - 1)
+        edge_of = np.where(self.free < E, self.free, self.free - E)
+        self.dof_groups = (np.arange(self.K - 1)[:, None] * E + edge_of[None, :]).reshape(-1)
         self._jac = None
         self._chess = None
 
