@@ -224,7 +224,9 @@ def interpolate(
     solver : {"kkt", "augmented-lagrangian"}
         For ``method="geodesic"``. ``"kkt"`` also solves the nodal problem (as unconstrained Newton).
     start : {"linear", "half", "least-squares"}
-        Initial path for the geodesic solvers.
+        Initial path for the geodesic solvers: linear blend (of NRIC for ``"geodesic"``, of positions for
+        ``"nodal"``), the reference code's half/half start, or the linear NRIC blend reconstructed by least
+        squares (for ``"nodal"`` too: a start that keeps large rotations intact).
     bending_weight, mu, lam : float
         Energy parameters (NRIC.md §5): ``W = W_mem(mu, lam) + bending_weight * W_bend``.
     tol : float, optional
@@ -317,10 +319,20 @@ def interpolate(
     else:  # nodal
         from .nodal_path import solve_nodal_geodesic
 
+        if start == "linear":  # the classical start: linear blend of positions
+            start_positions = None
+        elif start == "half":
+            start_positions = np.repeat(B[None], n_steps + 1, axis=0)
+            start_positions[: 1 + (n_steps - 1) // 2] = A
+        elif start == "least-squares":  # the linear NRIC blend, reconstructed: keeps rotations intact
+            start_positions, _ = _reconstruct_path(start_path(zA, zB, n_steps, "linear"), topo, A, B,
+                                                   force_lsq=True)
+        else:
+            raise ValueError(f"start must be one of {STARTS}, got {start!r}")
         t_setup = time.perf_counter()
         frames_raw, sres = solve_nodal_geodesic(topo, A, B, n_steps, bending_weight=bending_weight, mu=mu,
                                                 lam=lam, tol=tol, max_iter=max_iter, spd_backend=spd_backend,
-                                                callback=callback)
+                                                callback=callback, start=start_positions)
         t_opt = time.perf_counter()
         frames = place_frames(frames_raw, A, B)
         t_rec = time.perf_counter()

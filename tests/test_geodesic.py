@@ -88,7 +88,9 @@ def test_geodesic_below_linear_and_equal_to_nodal(path_a, path_b, n_steps):
     B, _ = load_shared(path_b)
     geo = interpolate(A, B, F, n_steps, method="geodesic")
     lin = interpolate(A, B, F, n_steps, method="linear")
-    nod = interpolate(A, B, F, n_steps, method="nodal")
+    # The nodal problem is started from the reconstructed NRIC blend: from the linear blend of positions it can
+    # end in another local minimum (plate4SD: 0.602 instead of 0.280).
+    nod = interpolate(A, B, F, n_steps, method="nodal", start="least-squares")
     assert geo.success and nod.success, (geo.message, nod.message)
     assert geo.path_energy <= lin.path_energy * (1 + 1e-12)
     assert abs(geo.path_energy - nod.path_energy) <= 1e-5 * geo.path_energy
