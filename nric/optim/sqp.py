@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ConvergenceWarning
-from ..linalg import NotPositiveDefiniteError, PatternAssembler, SPDSolver, nested_dissection_order
+from ..linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_order
 from .problem import SolverResult, SolverStats
 
 __all__ = ["kkt_newton"]
@@ -124,7 +124,8 @@ def kkt_newton(
         if system is None or not system.matches(H, HC, Jm):
             system = _AugmentedSystem(H, HC, Jm)
             if spd.ordering is None:
-                spd.ordering = nested_dissection_order(system.pattern(), getattr(problem, "dof_groups", None))
+                spd.ordering = nested_dissection_order(system.pattern(H, HC, Jm),
+                                                       getattr(problem, "dof_groups", None))
         rho = system.choose_rho(H, HC, Jm, rho_ratio) if m else 0.0
         factor, shift, rho = _factorize_with_shift(system, H, HC, Jm, rho, shift, spd, stats, max_shift_tries)
         if factor is None:
@@ -134,7 +135,7 @@ def kkt_newton(
         def kkt_solve(rhs_g, rhs_c, lam_start, rtol=0.0):
             return _solve_kkt(factor, J, rho, rhs_g, rhs_c, lam_start, stats=stats, rtol=rtol)
 
-        dx, lam_new = kkt_solve(g, c, lam, rtol=min(1e-3, max(viol, opt / scale) ** 1.0) if m else 0.0)
+        dx, lam_new = kkt_solve(g, c, lam, rtol=min(1e-3, max(viol, opt / scale) ** 2.0) if m else 0.0)
         # l1 merit: penalty above the multipliers' size makes dx a descent direction.
         c1 = float(np.abs(c).sum())
         lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
@@ -214,77 +215,49 @@ def _eval_trial(problem, x, m, stats):
 
 
 class _AugmentedSystem:
-    """``M = H - HC + rho J^T J + shift I`` assembled on one pattern fixed at construction.
+    """``M = H - HC + rho J^T J + shift I`` from sparse products and sums.
 
-    ``J^T J`` is formed from the products of the entries within each row of ``J`` (a fixed list of pairs),
-    so the pattern never depends on values (a sparse matrix product would drop exact zeros and change it),
-    and the SPD backend can keep its symbolic factorisation across iterations.
+    The pattern is the same every iteration in practice (the SPD backend re-analyses only if it changes), and
+    scipy's compiled kernels make one assembly a few milliseconds.
     """
 
     def __init__(self, H, HC, J):
-        n = H.shape[0]
-        self._H = (H.indptr.copy(), H.indices.copy())
-        self._HC = None if HC is None else (HC.indptr.copy(), HC.indices.copy())
-        self._J = None if J is None else (J.indptr.copy(), J.indices.copy())
-        rows = [_csr_rows(H), ]
-        cols = [H.indices]
-        if HC is not None:
-            rows.append(_csr_rows(HC))
-            cols.append(HC.indices)
-        if J is not None:
-            self._p1, self._p2 = _row_pairs(J.indptr)
-            rows.append(J.indices[self._p1])
-            cols.append(J.indices[self._p2])
-        diag = np.arange(n)
-        rows.append(diag)
-        cols.append(diag)
-        self.assembler = PatternAssembler(np.concatenate(rows), np.concatenate(cols), (n, n))
-        self.n = n
+        self.n = H.shape[0]
+        self._eye = sp.identity(self.n, format="csr")
+        self._pattern = None
 
     def matches(self, H, HC, J) -> bool:
-        same = lambda a, ref: (a is None and ref is None) or (  # noqa: E731
-            a is not None and ref is not None and np.array_equal(a.indptr, ref[0]) and np.array_equal(a.indices, ref[1]))
-        return same(H, self._H) and same(HC, self._HC) and same(J, self._J)
+        return H.shape[0] == self.n
 
-    def pattern(self) -> sp.csr_matrix:
-        return self.assembler.csr(np.ones(self.assembler.nnz))
+    def pattern(self, H, HC, J) -> sp.csr_matrix:
+        """Structure of ``M`` (for the fill-reducing ordering)."""
+        P = abs(H) + self._eye
+        if HC is not None:
+            P = P + abs(HC)
+        if J is not None:
+            absJ = abs(J)
+            P = P + (absJ.T @ absJ)
+        return P.tocsr()
 
     def choose_rho(self, H, HC, J, ratio) -> float:
         """``rho`` balancing the mean diagonals of ``H_L`` and ``J^T J``, times ``ratio``."""
-        dh = H.diagonal() - (HC.diagonal() if HC is not None else 0.0)
         dj = np.asarray(J.multiply(J).sum(axis=0)).ravel()
         mean_j = float(dj.mean())
         if mean_j <= 0:
             return 0.0
-        return ratio * max(float(np.abs(dh).mean()), 1e-12) / mean_j
+        return ratio * self.mean_abs_diagonal(H, HC) / mean_j
 
     def assemble(self, H, HC, J, rho: float, shift: float) -> sp.csr_matrix:
-        parts = [H.data]
-        if HC is not None:
-            parts.append(-HC.data)
-        if J is not None:
-            parts.append(rho * J.data[self._p1] * J.data[self._p2])
-        parts.append(np.full(self.n, shift))
-        return self.assembler.assemble(np.concatenate(parts))
+        M = H - HC if HC is not None else H.copy()
+        if J is not None and rho:
+            M = M + rho * (J.T @ J)
+        if shift:
+            M = M + shift * self._eye
+        return M.tocsr()
 
     def mean_abs_diagonal(self, H, HC) -> float:
         dh = H.diagonal() - (HC.diagonal() if HC is not None else 0.0)
         return max(float(np.abs(dh).mean()), 1e-12)
-
-
-def _csr_rows(A) -> np.ndarray:
-    return np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
-
-
-def _row_pairs(indptr):
-    """All ordered pairs ``(p, q)`` of entry positions that share a row of a CSR matrix."""
-    counts = np.diff(indptr)
-    first = np.repeat(np.arange(indptr[-1]), np.repeat(counts, counts))
-    # for entry p in row r, its partners are indptr[r] .. indptr[r+1]-1
-    starts = np.repeat(indptr[:-1], counts * counts)
-    within = np.arange(len(first)) - np.repeat(np.cumsum(counts * counts) - counts * counts, counts * counts)
-    second = starts + within % np.repeat(counts, counts * counts)
-    return first, second
 
 
 def _factorize_with_shift(system, H, HC, J, rho, shift, spd, stats, max_tries, rho_growth=(100.0, 100.0)):
