@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import shutil
 import sys
 import tempfile
@@ -100,13 +101,14 @@ def _check_output_folder(out: Path, inputs, force: bool) -> None:
 
 
 def handle_interpolate(args) -> int:
-    if args.steps < 1:
-        raise UserError(f"--steps must be at least 1, got {args.steps}")
-    if args.bending_weight < 0 or args.mu <= 0 or args.lam < 0:
-        raise UserError(f"need --bending-weight >= 0, --mu > 0, --lambda >= 0; got {args.bending_weight}, "
+    if not 1 <= args.steps <= 10000:
+        raise UserError(f"--steps must be between 1 and 10000, got {args.steps}")
+    finite = all(math.isfinite(v) for v in (args.bending_weight, args.mu, args.lam))
+    if not finite or args.bending_weight < 0 or args.mu <= 0 or args.lam < 0:
+        raise UserError(f"need finite --bending-weight >= 0, --mu > 0, --lambda >= 0; got {args.bending_weight}, "
                         f"{args.mu}, {args.lam}")
-    if args.tol is not None and not args.tol > 0:
-        raise UserError(f"--tol must be positive, got {args.tol}")
+    if args.tol is not None and not (math.isfinite(args.tol) and args.tol > 0):
+        raise UserError(f"--tol must be a positive number, got {args.tol}")
     if args.max_iter is not None and args.max_iter < 1:
         raise UserError(f"--max-iter must be at least 1, got {args.max_iter}")
     inputs = [args.mesh_a, args.mesh_b]
@@ -122,6 +124,7 @@ def handle_interpolate(args) -> int:
     B, F_b = load_mesh(args.mesh_b)
     check_same_connectivity(F_a, F_b, len(A), len(B), names=(str(args.mesh_a), str(args.mesh_b)))
     if args.report is not None:
+        args.report.parent.mkdir(parents=True, exist_ok=True)
         check_output_path(args.report, inputs=inputs)
 
     solver = _SOLVERS[args.solver]

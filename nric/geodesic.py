@@ -49,7 +49,8 @@ class InterpolationResult:
         Positions; ``vertices[0]`` is A and ``vertices[-1]`` is B, exactly as given.
     faces : (n_faces, 3) int64 array
     z : (n_steps + 1, 2 * n_edges) float64 array
-        NRIC of every shape (optimised values for the geodesic; of the reconstructed meshes otherwise).
+        NRIC of every shape: the optimised values for the geodesic, the blend itself for ``"linear"`` (so its
+        integrability violation is what is reported), those of the output meshes for ``"nodal"``.
     path_energy : float
         ``K * sum(step_energies)``.
     step_energies : (n_steps,) float64 array
@@ -143,21 +144,25 @@ def _kabsch(X, Y, weights=None):
     return R, cy - cx @ R
 
 
-def place_frames(frames, A, B):
+def place_frames(frames, A, B, topo: Topology | None = None):
     """Rigidly place inner frames so the sequence plays smoothly from A to B.
 
     Frame ``k`` (``t = k/K``) is moved by the rigid motion that best fits it to the position blend
-    ``(1 - t) A + t B``; that target moves continuously with ``t``, so consecutive frames do not jump. The first
-    and last frames are replaced by A and B exactly.
+    ``(1 - t) A + t B``; that target moves continuously with ``t``, so consecutive frames do not jump. With
+    ``topo``, every connected component is fitted on its own (NRIC do not fix how components sit relative to
+    each other). The first and last frames are replaced by A and B exactly.
     """
     frames = np.array(frames, dtype=np.float64)
     K = len(frames) - 1
     out = frames.copy()
+    labels = np.zeros(len(A), np.int64) if topo is None else topo.vertex_components
+    groups = [np.flatnonzero(labels == c) for c in range(int(labels.max()) + 1)]
     for k in range(1, K):  # loop over path steps
         t = k / K
         target = (1 - t) * A + t * B
-        R, tr = _kabsch(frames[k], target)
-        out[k] = frames[k] @ R + tr
+        for sel in groups:  # loop over components
+            R, tr = _kabsch(frames[k][sel], target[sel])
+            out[k][sel] = frames[k][sel] @ R + tr
     out[0] = A
     out[-1] = B
     return out
@@ -182,8 +187,6 @@ def _validate_pair(A, B, F):
     for name, V in (("A", A), ("B", B)):
         if V.ndim != 2 or V.shape[1] != 3:
             raise MeshValidationError(f"{name}: expected vertex positions of shape (n_vertices, 3), got {V.shape}")
-        if not np.issubdtype(V.dtype, np.floating):
-            V = V.astype(np.float64)
         if not np.all(np.isfinite(V)):
             bad = int(np.flatnonzero(~np.isfinite(V).all(1))[0])
             raise MeshValidationError(f"{name}: coordinates must be finite, vertex {bad} is {V[bad].tolist()}")
@@ -228,10 +231,12 @@ def interpolate(
         ``"nodal"``), the reference code's half/half start, or the linear NRIC blend reconstructed by least
         squares (for ``"nodal"`` too: a start that keeps large rotations intact).
     bending_weight, mu, lam : float
-        Energy parameters (NRIC.md §5): ``W = W_mem(mu, lam) + bending_weight * W_bend``.
+        Energy parameters (Sassen et al. 2020, Sec. 5): ``W = W_mem(mu, lam) + bending_weight * W_bend``.
     tol : float, optional
         Optimality tolerance (relative to the start gradient); constraint tolerance is ``1e-11``.
     max_iter : int, optional
+    spd_backend : {"auto", "cvxopt", "cholespy", "superlu"}
+        Sparse Cholesky used by the solvers (see :class:`nric.linalg.SPDSolver`).
     progress : callable(dict), optional
         Called after every solver iteration with the iteration record.
 
@@ -246,11 +251,20 @@ def interpolate(
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-    if int(n_steps) != n_steps or n_steps < 1:
+    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
         raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
     n_steps = int(n_steps)
-    if bending_weight < 0 or mu <= 0 or lam < 0:
-        raise ValueError(f"need bending_weight >= 0, mu > 0, lam >= 0; got {bending_weight}, {mu}, {lam}")
+    if not all(np.isfinite([bending_weight, mu, lam])) or bending_weight < 0 or mu <= 0 or lam < 0:
+        raise ValueError(f"need finite bending_weight >= 0, mu > 0, lam >= 0; got {bending_weight}, {mu}, {lam}")
+    if tol is not None and not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be a positive number, got {tol!r}")
+    if max_iter is not None and (isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1):
+        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+    if start not in STARTS:
+        raise ValueError(f"start must be one of {STARTS}, got {start!r}")
+    if method != "geodesic" and solver != "kkt":
+        warnings.warn(f"interpolate: solver={solver!r} applies to method='geodesic' only; method={method!r} "
+                      "uses Newton's method", UserWarning, stacklevel=2)
     A, B, topo = _validate_pair(A, B, F)
     settings = {"start": start, "bending_weight": bending_weight, "mu": mu, "lambda": lam, "tol": tol,
                 "max_iter": max_iter}
@@ -308,7 +322,7 @@ def interpolate(
             frames_raw, sres2 = solve_nodal_geodesic(topo, A, B, n_steps, bending_weight=bending_weight, mu=mu,
                                                      lam=lam, tol=tol, max_iter=max_iter, spd_backend=spd_backend,
                                                      callback=callback, start=start_frames)
-            frames, rec_ok = place_frames(frames_raw, A, B), True
+            frames, rec_ok = place_frames(frames_raw, A, B, topo), True
             Z_report = to_nric(frames, topo)
             success = success and sres2.success
             message = f"NRIC: {message}; refined in positions (not simply connected): {sres2.message}"
@@ -334,7 +348,7 @@ def interpolate(
                                                 lam=lam, tol=tol, max_iter=max_iter, spd_backend=spd_backend,
                                                 callback=callback, start=start_positions)
         t_opt = time.perf_counter()
-        frames = place_frames(frames_raw, A, B)
+        frames = place_frames(frames_raw, A, B, topo)
         t_rec = time.perf_counter()
         success, message = sres.success, sres.message
         iters, nfac = sres.stats.n_iterations, sres.stats.n_factorizations
@@ -415,4 +429,4 @@ def _reconstruct_path(Z, topo, A, B, force_lsq=False, integrable_tol=1e-8):
             ok = ok and bool(rec.success)
         V_prev = np.asarray(rec.V, np.float64)
         frames[k] = V_prev
-    return place_frames(frames, A, B), ok
+    return place_frames(frames, A, B, topo), ok

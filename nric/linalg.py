@@ -72,14 +72,6 @@ class PatternAssembler:
     def csr(self, data) -> sp.csr_matrix:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
 
-    def slots(self, rows, cols) -> np.ndarray:
-        """Position in CSR data of the given coordinates (which must be in the pattern)."""
-        key = np.asarray(rows, np.int64) * self.shape[1] + np.asarray(cols, np.int64)
-        ukey = self.rows * self.shape[1] + self.cols
-        pos = np.searchsorted(ukey, key)
-        if np.any(pos >= len(ukey)) or np.any(ukey[np.minimum(pos, len(ukey) - 1)] != key):
-            raise ValueError("slots: some coordinates are not in the pattern")
-        return pos
 
 
 # --------------------------------------------------------------------------- SPD factorisation
@@ -154,7 +146,8 @@ class SPDSolver:
         if self.backend == "cholmod":  # older spelling
             self.backend = available_spd_backends()[0] if available_spd_backends()[0] != "superlu" else "superlu"
         if self.backend not in ("cvxopt", "cholespy", "superlu"):
-            raise ValueError(f"backend must be 'auto', 'cvxopt', 'cholespy' or 'superlu', got {backend!r}")
+            source = "$NRIC_SPD_BACKEND" if backend == "auto" else "backend"
+            raise ValueError(f"{source} must be 'auto', 'cvxopt', 'cholespy' or 'superlu', got {self.backend!r}")
         if self.backend not in available_spd_backends():
             raise ImportError(f"SPD backend {self.backend!r} is not installed (pip install {self.backend})")
         self.ordering = None if ordering is None else np.asarray(ordering, np.int64)

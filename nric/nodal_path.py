@@ -3,8 +3,9 @@
 The shell energy is invariant under a rigid motion of either argument, so each inner shape has a six-dimensional
 family of equivalent positions and the Hessian is singular along it. We fix that family by a gauge that any
 shape can satisfy after a rigid motion: all positions are expressed in a frame built from one well-shaped face
-``(p, q, r)`` of A, and in every inner shape ``p`` sits at the origin, ``q`` on the first axis and ``r`` in
-the plane of the first two axes (six coordinates fixed at zero). The remaining unknowns define each shape up to
+``(p, q, r)`` of A (one per connected component, since each component moves on its own), and in every inner
+shape ``p`` sits at the origin, ``q`` on the first axis and ``r`` in the plane of the first two axes (six
+coordinates per component fixed at zero). The remaining unknowns define each shape up to
 nothing, and the energy is unchanged.
 """
 
@@ -18,24 +19,34 @@ from .topology import Topology
 __all__ = ["NodalPathProblem", "solve_nodal_geodesic"]
 
 
-def _gauge_face(topo: Topology, A) -> np.ndarray:
-    """The face of A with the best shape quality (area over squared longest edge), as vertex indices."""
+def _gauge_faces(topo: Topology, A) -> np.ndarray:
+    """Per component, the face of A with the best shape quality (area over squared longest edge): (n_comp, 3)."""
     F = topo.faces
     P = A[F]
     area2 = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
     longest = np.max(np.linalg.norm(P - np.roll(P, 1, axis=1), axis=2), axis=1)
-    return F[int(np.argmax(area2 / np.maximum(longest, 1e-300) ** 2))]
+    quality = area2 / np.maximum(longest, 1e-300) ** 2
+    comp = topo.face_components
+    order = np.lexsort((-quality, comp))  # best face first within each component
+    first = np.flatnonzero(np.r_[True, comp[order][1:] != comp[order][:-1]])
+    return F[order[first]]
 
 
-def _gauge_transform(V, p, q, r):
-    """Rigidly move ``V`` so that ``p`` is at 0, ``q`` on +x and ``r`` in the xy-plane with y > 0."""
-    e1 = V[q] - V[p]
-    e1 = e1 / np.linalg.norm(e1)
-    n = np.cross(V[q] - V[p], V[r] - V[p])
-    e3 = n / np.linalg.norm(n)
-    e2 = np.cross(e3, e1)
-    R = np.stack([e1, e2, e3], axis=1)
-    return (V - V[p]) @ R
+def _gauge_transform(V, gauges, vertex_components):
+    """Move each component rigidly so its ``p`` is at 0, ``q`` on +x and ``r`` in the xy-plane (y > 0).
+
+    Each component of a shell can move rigidly on its own without changing the energy, so each gets its frame.
+    """
+    out = np.empty_like(V)
+    for c, (p, q, r) in enumerate(gauges):  # loop over components
+        e1 = V[q] - V[p]
+        e1 = e1 / np.linalg.norm(e1)
+        n = np.cross(V[q] - V[p], V[r] - V[p])
+        e3 = n / np.linalg.norm(n)
+        R = np.stack([e1, np.cross(e3, e1), e3], axis=1)
+        sel = vertex_components == c
+        out[sel] = (V[sel] - V[p]) @ R
+    return out
 
 
 class NodalPathProblem(PathProblem):
@@ -53,10 +64,11 @@ class NodalPathProblem(PathProblem):
         self.topo = topo
         A = np.asarray(A, np.float64)
         B = np.asarray(B, np.float64)
-        self.gauge = p, q, r = _gauge_face(topo, A)
-        self.A_gauged = _gauge_transform(A, p, q, r)
-        self.B_gauged = _gauge_transform(B, p, q, r)
-        fixed = np.array([3 * p, 3 * p + 1, 3 * p + 2, 3 * q + 1, 3 * q + 2, 3 * r + 2])
+        self.gauge = _gauge_faces(topo, A)
+        self.A_gauged = self.gauged(A)
+        self.B_gauged = self.gauged(B)
+        p, q, r = self.gauge.T
+        fixed = np.concatenate([3 * p, 3 * p + 1, 3 * p + 2, 3 * q + 1, 3 * q + 2, 3 * r + 2])
         free = np.setdiff1d(np.arange(3 * topo.n_vertices), fixed)
         n = topo.n_vertices
         super().__init__(energy, self.A_gauged, self.B_gauged, n_steps, free,
@@ -65,8 +77,8 @@ class NodalPathProblem(PathProblem):
         self.dof_groups = (np.arange(self.K - 1)[:, None] * n + (free // 3)[None, :]).reshape(-1)
 
     def gauged(self, V) -> np.ndarray:
-        """``V`` moved rigidly into the gauge."""
-        return _gauge_transform(np.asarray(V, np.float64), *self.gauge)
+        """``V`` moved rigidly (each component on its own) into the gauge."""
+        return _gauge_transform(np.asarray(V, np.float64), self.gauge, self.topo.vertex_components)
 
     def positions(self, x) -> np.ndarray:
         """``(K + 1, n_vertices, 3)`` positions of the whole path (ends in the gauge frame)."""

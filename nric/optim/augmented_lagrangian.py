@@ -42,7 +42,7 @@ from .problem import SolverResult, SolverStats
 
 __all__ = ["augmented_lagrangian"]
 
-# GOAST's line-search Newton settings inside its augmented Lagrangian (NRIC.md Sec. 6).
+# GOAST's line-search Newton settings inside its augmented Lagrangian (the reference implementation (Sassen et al. 2020) Sec. 6).
 _INNER = dict(shift_beta=1e-3, shift_increase=10.0, max_shift_tries=30, sigma=0.1, step_max=4.0, step_min=1e-15)
 
 

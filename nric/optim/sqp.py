@@ -96,7 +96,7 @@ def kkt_newton(
     lam = projector.least_squares(J, g) if (lam0 is None and m) else (
         np.zeros(m) if lam0 is None else np.array(lam0, dtype=np.float64))
     scale = max(1.0, float(np.abs(g).max(initial=0.0)))
-    system = None  # fixed-pattern assembly of H_L + shift I + rho J^T J, built at the first iteration
+    system = None  # assembles H_L + shift I + rho J^T J
     nu = 0.0  # l1 merit penalty
     n_rounding_steps = 0
     shift = 0.0
@@ -269,9 +269,9 @@ def _factorize_with_shift(system, H, HC, J, rho, shift, spd, stats, max_tries, r
     ``(factor, shift, rho)``; ``factor`` is None if nothing worked.
     """
     diag_scale = system.mean_abs_diagonal(H, HC)
-    attempts = [(rho * g, 0.0) for g in np.cumprod((1.0,) + tuple(rho_growth))] if J is not None else [(rho, 0.0)]
-    rho_last = attempts[-1][0]
-    for rho_try, _ in attempts:
+    attempts = [rho * g for g in np.cumprod((1.0,) + tuple(rho_growth))] if J is not None else [rho]
+    rho_last = attempts[-1]
+    for rho_try in attempts:
         try:
             factor = spd.factorize(system.assemble(H, HC, J, rho_try, 0.0))
             return factor, 0.0, rho_try
@@ -330,9 +330,10 @@ def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60):
 class _MultiplierProjector:
     """Minimum-norm multipliers through one factorisation of ``J J^T + eps I`` per Jacobian.
 
-    ``eps`` is ``1e-8`` of the mean diagonal: small enough to leave the well-determined part of the
-    multipliers accurate to about ``1e-8 / sigma_min^2`` (only the Hessian of L uses them), large enough that
-    rounding in ``J v`` along the null space of ``J^T`` is not amplified.
+    ``eps`` is ``_MULTIPLIER_DAMPING`` (1e-4) of the mean diagonal: it leaves the well-determined multipliers
+    nearly unchanged (only the Hessian of L uses these) and damps those of nearly redundant constraint
+    combinations (closed surfaces: singular values around 1e-3 of the largest), whose huge, erratic values
+    would otherwise make the Hessian of the Lagrangian useless.
     """
 
     def __init__(self, backend):
