@@ -60,6 +60,14 @@ def test_refuses_non_empty_folder_unless_forced(tmp_path, capsys):
     assert not (out / "keep.txt").exists() and (out / "frame_002.ply").exists()
 
 
+def test_report_in_a_new_folder(tmp_path, capsys):
+    report = tmp_path / "reports" / "deep" / "r.json"
+    code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "--steps", 2, "--out", tmp_path / "o", "--report",
+                       report, "--no-progress")
+    assert code == 0, err
+    assert json.loads(report.read_text())["n_steps"] == 2 and not (tmp_path / "o" / "report.json").exists()
+
+
 def test_never_replaces_a_folder_holding_an_input(tmp_path, capsys):
     folder = tmp_path / "inputs"
     folder.mkdir()
@@ -89,6 +97,8 @@ def test_failed_run_leaves_nothing(tmp_path, capsys, monkeypatch):
     (["--steps", "0"], "--steps"),
     (["--steps", "2", "--bending-weight", "-1"], "bending-weight"),
     (["--steps", "2", "--tol", "0"], "--tol"),
+    (["--steps", "2", "--mu", "nan"], "finite"),
+    (["--steps", "100000"], "--steps"),
 ])
 def test_bad_arguments(tmp_path, capsys, argv, fragment):
     code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "--out", tmp_path / "o", *argv)

@@ -179,6 +179,14 @@ def test_bad_input(plate121):
         interpolate(A, B, F, 2, method="spline")
     with pytest.raises(ValueError, match="solver"):
         interpolate(A, B, F, 2, solver="magic")
+    for kwargs, fragment in ((dict(tol=float("nan")), "tol"), (dict(tol=-1.0), "tol"), (dict(max_iter=-5), "max_iter"),
+                             (dict(start="bogus"), "start"), (dict(mu=float("inf")), "finite")):
+        with pytest.raises(ValueError, match=fragment):
+            interpolate(A, B, F, 2, **kwargs)
+    with pytest.raises(ValueError, match="n_steps"):
+        interpolate(A, B, F, True)
+    with pytest.warns(UserWarning, match="applies to method='geodesic' only"):
+        interpolate(A, B, F, 1, method="linear", solver="augmented-lagrangian")
     with pytest.raises(TopologyMismatchError):
         interpolate(A, B[:-1], F, 2)
     with pytest.raises(MeshValidationError, match="finite"):
