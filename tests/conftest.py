@@ -38,6 +38,22 @@ SHARED_PAIRS = [
 ]
 
 
+def import_cli():
+    """``nric_cli`` installed, or else ``cli/`` of this checkout imported under that name."""
+    import importlib.util
+    import sys
+
+    try:
+        import nric_cli
+    except ImportError:
+        spec = importlib.util.spec_from_file_location(
+            "nric_cli", REPO / "cli" / "__init__.py", submodule_search_locations=[str(REPO / "cli")])
+        nric_cli = importlib.util.module_from_spec(spec)
+        sys.modules["nric_cli"] = nric_cli
+        spec.loader.exec_module(nric_cli)
+    return nric_cli
+
+
 def shared_mesh_paths():
     """Every mesh under ../shared/data except the deliberately mismatched pair."""
     if not SHARED_DATA.is_dir():

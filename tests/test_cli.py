@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import logging
 import os
@@ -15,27 +14,14 @@ import types
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, TOL, bbox_diagonal, procedural_meshes
+from conftest import REPO, TOL, bbox_diagonal, procedural_meshes, import_cli
 
 from nric.coords import to_nric
 from nric.io import load_mesh, save_mesh
 from nric.topology import Topology
 
 
-def _import_cli():
-    """``nric_cli`` installed, or else ``cli/`` of this checkout imported under that name."""
-    try:
-        import nric_cli
-    except ImportError:
-        spec = importlib.util.spec_from_file_location(
-            "nric_cli", REPO / "cli" / "__init__.py", submodule_search_locations=[str(REPO / "cli")])
-        nric_cli = importlib.util.module_from_spec(spec)
-        sys.modules["nric_cli"] = nric_cli
-        spec.loader.exec_module(nric_cli)
-    return nric_cli
-
-
-_import_cli()
+import_cli()
 from nric_cli import main as cli  # noqa: E402
 
 PLATE_A = REPO / "data" / "plate" / "plate_rolledA.ply"

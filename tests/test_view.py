@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 
 import numpy as np
 import pytest
-from conftest import REPO, procedural_meshes
+from conftest import REPO, procedural_meshes, import_cli
 
 from nric import shapes
 from nric.coords import to_nric
@@ -17,20 +16,7 @@ from nric.topology import Topology
 ps = pytest.importorskip("polyscope", reason="the viewer tests need polyscope (pip install nric[viz])")
 
 
-def _import_cli():
-    """``nric_cli`` installed, or else ``cli/`` of this checkout imported under that name."""
-    try:
-        import nric_cli
-    except ImportError:
-        spec = importlib.util.spec_from_file_location(
-            "nric_cli", REPO / "cli" / "__init__.py", submodule_search_locations=[str(REPO / "cli")])
-        nric_cli = importlib.util.module_from_spec(spec)
-        sys.modules["nric_cli"] = nric_cli
-        spec.loader.exec_module(nric_cli)
-    return nric_cli
-
-
-_import_cli()
+import_cli()
 from nric_cli import view  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -492,12 +492,10 @@ def nodal_shell_energy(V_ref, V_def, topo: Topology, bending_weight: float = 1e-
     -------
     float (numpy input, no batch), (...) float64 array (numpy input, batch), or differentiable tensor.
     """
+    from .shell import evaluate_like_inputs
+
     energy = NodalShellEnergy(topo, bending_weight=bending_weight, mu=mu, lam=lam)
-    if isinstance(V_ref, torch.Tensor) or isinstance(V_def, torch.Tensor):
-        return energy.value(V_ref, V_def, check=check)
-    with torch.no_grad():
-        value = energy.value(np.asarray(V_ref), np.asarray(V_def), check=check).numpy()
-    return float(value) if value.ndim == 0 else value
+    return evaluate_like_inputs(energy, V_ref, V_def, check)
 
 
 def _as_positions(V, name: str, n_vertices: int, like: torch.Tensor | None = None) -> torch.Tensor:

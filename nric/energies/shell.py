@@ -680,11 +680,13 @@ def shell_energy(z_ref, z_def, topo: Topology, bending_weight: float = 1e-3, mu:
     -------
     float (numpy input, no batch), (...) float64 array (numpy input, batch), or differentiable tensor.
     """
-    energy = ShellEnergy(topo, bending_weight=bending_weight, mu=mu, lam=lam)
-    if isinstance(z_ref, torch.Tensor) or isinstance(z_def, torch.Tensor):
-        return energy.value(z_ref, z_def, check=check)
-    z_ref = np.asarray(z_ref)
-    z_def = np.asarray(z_def)
+    return evaluate_like_inputs(ShellEnergy(topo, bending_weight=bending_weight, mu=mu, lam=lam), z_ref, z_def, check)
+
+
+def evaluate_like_inputs(energy, ref, deformed, check: bool):
+    """``energy.value`` as the functional wrappers return it: a tensor for torch input, else float or array."""
+    if isinstance(ref, torch.Tensor) or isinstance(deformed, torch.Tensor):
+        return energy.value(ref, deformed, check=check)
     with torch.no_grad():
-        value = energy.value(z_ref, z_def, check=check).numpy()
+        value = energy.value(np.asarray(ref), np.asarray(deformed), check=check).numpy()
     return float(value) if value.ndim == 0 else value
