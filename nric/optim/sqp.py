@@ -277,15 +277,17 @@ def _factorize_with_shift(system, H, HC, J, rho, shift, spd, stats, max_tries, r
             return factor, 0.0, rho_try
         except NotPositiveDefiniteError:
             pass
-    # Restart the shift search from a reduced previous shift (as interior point codes do).
-    trial = max(1e-8 * diag_scale, shift / 3.0)
+    # Restart the shift search from a reduced previous shift (as interior point codes do); a first shift
+    # starts at 1e-4 of the mean diagonal and grows faster, since its size is not known yet.
+    first = shift == 0.0
+    trial = 1e-4 * diag_scale if first else max(1e-8 * diag_scale, shift / 3.0)
     for _ in range(max_tries):
         try:
             factor = spd.factorize(system.assemble(H, HC, J, rho_last, trial))
             stats.max_shift = max(stats.max_shift, trial)
             return factor, trial, rho_last
         except NotPositiveDefiniteError:
-            trial *= 8.0
+            trial *= 10.0 if first else 8.0
     return None, trial, rho_last
 
 
