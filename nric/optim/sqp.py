@@ -5,20 +5,25 @@ For ``min f(x)`` subject to ``c(x) = 0`` with Lagrangian ``L = f - lam . c`` eac
     [ H_L  -J^T ] [ dx   ]   [ -g ]
     [ J     0   ] [ lam+ ] = [ -c ]
 
-exactly, without an indefinite factorisation. Adding ``rho J^T (J dx + c) = 0`` to the first row gives the SPD
-matrix ``M = H_L + delta I + rho J^T J`` (SPD exactly when ``H_L + delta I`` is positive definite on the null
-space of ``J`` and ``rho`` is large enough), and the multipliers solve the Schur system
+without an indefinite factorisation. Adding ``rho J^T (J dx + c) = 0`` to the first row gives the SPD matrix
+``M = H_L + delta I + rho J^T J`` (SPD when ``H_L + delta I`` is positive definite on the null space of ``J``
+and ``rho`` is large enough). One solve with its factor gives the stabilised step (the KKT step with
+``-(1/rho) I`` in the constraint block); MINRES on the Schur system
 
     (J M^-1 J^T) lam+ = -c + J M^-1 (g + rho J^T c),
 
-whose matrix has eigenvalues ``s / (1 + rho s)``, all close to ``1 / rho``: preconditioned MINRES converges
-in a handful of iterations, each costing one pair of triangular solves with the factor of ``M``. A failed Cholesky
-factorisation is the inertia test: ``delta`` grows until it succeeds (capped). Steps are globalised by an
-``l1`` merit line search with one second-order correction against the Maratos effect.
+whose matrix has eigenvalues ``s / (1 + rho s)``, close to ``1 / rho`` except along nearly redundant
+constraints, then refines the multipliers to a tolerance that tightens as the iterates converge (inexact
+Newton). A failed Cholesky factorisation is the inertia test: ``rho``, then a shift ``delta``, grows until it
+succeeds (capped). The Hessian of the Lagrangian uses minimum-norm, damped multipliers, so nearly redundant
+constraints (six per shape on closed surfaces) cannot spoil it. Steps are globalised by an ``l1`` merit line
+search with one second-order correction against the Maratos effect, and accepted at rounding level when the
+predicted decrease is below what ``f`` can resolve.
 
 References
 ----------
 Golub, Greif. On solving block-structured indefinite linear systems. SIAM J. Sci. Comput. 24 (2003).
+Wright. Superlinear convergence of a stabilized SQP method to a degenerate solution. COAP 11 (1998).
 Nocedal, Wright. Numerical Optimization, 2nd ed., Ch. 18 (SQP, merit functions, second-order correction).
 """
 
