@@ -389,23 +389,15 @@ def interpolate(
 
 
 def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback):
-    from .optim import kkt_newton
+    from .optim import augmented_lagrangian, kkt_newton
 
-    if solver == "kkt":
-        kwargs = {}
-        if tol is not None:
-            kwargs["tol_optimality"] = tol
-        if max_iter is not None:
-            kwargs["max_iter"] = max_iter
-        return kkt_newton(problem, x0, spd_backend=spd_backend, callback=callback, warn=False, **kwargs)
-    from .optim.augmented_lagrangian import augmented_lagrangian
-
+    run, iteration_limit = ((kkt_newton, "max_iter") if solver == "kkt" else (augmented_lagrangian, "max_outer"))
     kwargs = {}
     if tol is not None:
         kwargs["tol_optimality"] = tol
     if max_iter is not None:
-        kwargs["max_outer"] = max_iter
-    return augmented_lagrangian(problem, x0, spd_backend=spd_backend, callback=callback, warn=False, **kwargs)
+        kwargs[iteration_limit] = max_iter
+    return run(problem, x0, spd_backend=spd_backend, callback=callback, warn=False, **kwargs)
 
 
 def _reconstruct_path(Z, topo, A, B, force_lsq=False, integrable_tol=1e-8):

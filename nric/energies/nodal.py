@@ -499,15 +499,9 @@ def nodal_shell_energy(V_ref, V_def, topo: Topology, bending_weight: float = 1e-
 
 
 def _as_positions(V, name: str, n_vertices: int, like: torch.Tensor | None = None) -> torch.Tensor:
-    if isinstance(V, torch.Tensor):
-        t = V
-    else:
-        arr = np.asarray(V)
-        if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
-            raise TypeError(f"{name}: expected a float array or tensor, got dtype {arr.dtype}")
-        t = torch.as_tensor(arr, device=None if like is None else like.device)
-    if not t.is_floating_point():
-        t = t.to(torch.get_default_dtype() if like is None else like.dtype)
+    from .shell import _as_tensor
+
+    t = _as_tensor(V, name, like)
     if t.ndim < 2 or t.shape[-1] != 3 or t.shape[-2] != n_vertices:
         raise ValueError(f"{name}: expected shape (..., n_vertices = {n_vertices}, 3), got {tuple(t.shape)}")
     return t
