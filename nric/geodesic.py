@@ -57,6 +57,11 @@ class InterpolationResult:
         ``W[z_s, z_{s+1}]``, evaluated on the NRIC of the output meshes.
     max_integrability_violation : float
         ``max |G(z_k)|`` over the inner shapes of ``z``.
+    step_energies_membrane, step_energies_bending : (n_steps,) float64 arrays
+        The two summands of ``step_energies`` (bending already times the bending weight).
+    history : list of dict
+        One record per solver iteration: ``iteration``, ``f`` (objective), ``violation`` (max |G|),
+        ``optimality`` (max |grad L|), ``time`` (seconds since the solve began); empty for ``"linear"``.
     """
 
     vertices: np.ndarray
@@ -75,6 +80,9 @@ class InterpolationResult:
     wall_time_s: dict
     settings: dict = field(default_factory=dict)
     solver_result: object = None
+    step_energies_membrane: np.ndarray | None = None
+    step_energies_bending: np.ndarray | None = None
+    history: list = field(default_factory=list)
 
     def report(self) -> dict:
         """Plain-JSON summary (the CLI's report file)."""
@@ -88,6 +96,8 @@ class InterpolationResult:
             "n_faces": int(len(self.faces)),
             "path_energy": float(self.path_energy),
             "step_energies": [float(w) for w in self.step_energies],
+            "step_energies_membrane": _floats(self.step_energies_membrane),
+            "step_energies_bending": _floats(self.step_energies_bending),
             "max_integrability_violation": float(self.max_integrability_violation),
             "iterations": int(self.iterations),
             "n_factorizations": int(self.n_factorizations),
@@ -95,7 +105,16 @@ class InterpolationResult:
             "success": bool(self.success),
             "message": self.message,
             "settings": self.settings,
+            "history": [{k: float(v) if k != "iteration" else int(v) for k, v in h.items()
+                         if k in _HISTORY_KEYS} for h in self.history],
         }
+
+
+_HISTORY_KEYS = ("iteration", "f", "violation", "optimality", "time")
+
+
+def _floats(values):
+    return None if values is None else [float(v) for v in values]
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -271,6 +290,7 @@ def interpolate(
     energy = ShellEnergy(topo, bending_weight=bending_weight, mu=mu, lam=lam)
     zA, zB = to_nric(A, topo), to_nric(B, topo)
     callback = None if progress is None else (lambda it, x, info: progress(info))
+    sres2 = None  # the refinement in positions, for meshes that are not simply connected
 
     if method == "linear":
         Z = start_path(zA, zB, n_steps, "linear")
@@ -359,6 +379,11 @@ def interpolate(
     Zf = torch.from_numpy(to_nric(frames, topo))
     with torch.no_grad():
         w = energy.value(Zf[:-1], Zf[1:], check=False).numpy()
+        parts = energy.terms(Zf[:-1], Zf[1:], check=False)
+    history = [] if sres is None else list(sres.stats.history)
+    if sres2 is not None:
+        offset = history[-1]["iteration"] + 1 if history else 0
+        history += [dict(h, iteration=h["iteration"] + offset) for h in sres2.stats.history]
     from .integrability import Integrability
 
     G = Integrability(topo).values(torch.from_numpy(np.ascontiguousarray(Z_report[1:-1]))).numpy() \
@@ -385,6 +410,9 @@ def interpolate(
                      "total": t_end - t0},
         settings=settings,
         solver_result=sres,
+        step_energies_membrane=parts["membrane"].numpy(),
+        step_energies_bending=parts["bending"].numpy(),
+        history=history,
     )
 
 
