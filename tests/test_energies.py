@@ -577,3 +577,38 @@ def test_torch_func_transforms():
             assert _rel(_dense(energy, z_ref, z_def, block), H[i][j].numpy()) <= TOL.autograd, (name, block)
         batch = torch.stack([z_def, z_ref])
         assert torch.allclose(torch.func.vmap(lambda b: fn(z_ref, b))(batch), energy.value(z_ref, batch), rtol=1e-14)
+
+
+def _membrane_density_exact(x, y, mu, lam):
+    """The textbook membrane energy of one face in 60-digit arithmetic (reference for rounding tests)."""
+    import mpmath
+
+    with mpmath.workdps(60):
+        a, b, c = (mpmath.mpf(float(v)) for v in x)
+        at, bt, ct = (mpmath.mpf(float(v)) for v in y)
+
+        def area(p, q, r):
+            return mpmath.sqrt((p + q + r) * (-p + q + r) * (p - q + r) * (p + q - r)) / 4
+
+        A, At = area(a, b, c), area(at, bt, ct)
+        trace = (a * a * bt * bt + at * at * b * b - (a * a + b * b - c * c) * (at * at + bt * bt - ct * ct) / 2) / (
+            4 * A * A)
+        det = At * At / (A * A)
+        mu, lam = mpmath.mpf(mu), mpmath.mpf(lam)
+        return float(A * (mu * trace / 2 + lam * det / 4 - (mu / 2 + lam / 4) * mpmath.log(det) - mu - lam / 4))
+
+
+@pytest.mark.parametrize("strain", [1e-1, 1e-4, 1e-7, 1e-10])
+def test_membrane_energy_keeps_relative_accuracy_at_small_strain(strain):
+    # Consecutive shapes of a fine path differ by tiny strains; line searches compare such energies, so the
+    # value must be accurate relative to itself, not to the O(1) terms of the textbook formula.
+    from nric.energies import membrane_face_terms
+
+    rng = np.random.default_rng(7)
+    x = torch.from_numpy(rng.uniform(0.9, 1.3, (3, 50)) * np.array([[1.0], [0.95], [1.3]]))
+    y = x * (1 + strain * torch.from_numpy(rng.standard_normal((3, 50))))
+    mu, lam = 1.0, 0.7
+    value = membrane_face_terms(x.unbind(0), y.unbind(0), triangle_area(*x), triangle_area(*y), mu, lam).value
+    exact = np.array([_membrane_density_exact(x[:, f], y[:, f], mu, lam) for f in range(50)])
+    assert np.all(exact > 0)
+    np.testing.assert_allclose(value.numpy(), exact, rtol=1e-12, atol=0)

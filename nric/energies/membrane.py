@@ -77,6 +77,43 @@ def _symmetric(entry):
     return tuple(tuple(upper[min(i, j), max(i, j)] for j in range(3)) for i in range(3))
 
 
+def _density_from_differences(x, y, u, mu_u, area_ref, mu, lam):
+    """``W_f / A`` from the length *differences*, so that it keeps its relative accuracy for small strains.
+
+    The textbook form ``mu/2 tr G + lam/4 det G - (mu/2 + lam/4) log det G - mu - lam/4`` sums O(1) terms to a
+    result of the order of the squared strain: its absolute rounding error ``eps`` per unit area swamps the
+    value itself when consecutive shapes of a path are close (near-isometric steps, large coordinates), and
+    with it every line search that compares energies. With ``du = u~ - u = (y - x)(y + x)`` (exact differences)
+    and ``p = 16 A^2``::
+
+        tr G - 2 = 2 u.M du / p,    det G - 1 = delta = (2 u.M du + du.M du) / p,
+        density  = -(mu/2) du.M du / p + (mu/2 + lam/4) (delta - log1p(delta)),
+
+    whose two terms are each computed to relative accuracy (``delta - log1p(delta)`` by its series where
+    ``delta`` is small).
+    """
+    du = tuple((yi - xi) * (yi + xi) for xi, yi in zip(x, y))
+    mdu = _m_times(du)
+    p = 16.0 * area_ref * area_ref
+    cross = u[0] * mdu[0] + u[1] * mdu[1] + u[2] * mdu[2]  # u.M du = (M u).du
+    quad = du[0] * mdu[0] + du[1] * mdu[1] + du[2] * mdu[2]
+    delta = (2.0 * cross + quad) / p
+    return (-0.5 * mu) * quad / p + (0.5 * mu + 0.25 * lam) * _delta_minus_log1p(delta)
+
+
+_SERIES_RADIUS = 1e-2  # where the series of delta - log1p(delta) to delta^10 is exact to rounding
+
+
+def _delta_minus_log1p(delta):
+    """``delta - log(1 + delta)`` without cancellation for small ``delta`` (NaN for ``delta <= -1``)."""
+    small = delta.abs() < _SERIES_RADIUS
+    series = torch.zeros_like(delta)
+    for k in range(10, 1, -1):  # Horner on delta^2 * sum_{k=2..10} (-1)^k delta^(k-2) / k
+        series = series * delta + (1.0 if k % 2 == 0 else -1.0) / k
+    direct = delta - torch.log1p(torch.where(small, torch.zeros_like(delta), delta))
+    return torch.where(small, series * delta * delta, direct)
+
+
 def membrane_face_terms(len_ref, len_def, area_ref, area_def, mu: float, lam: float, order: int = 0,
                         blocks=()) -> MembraneFaceTerms:
     """Membrane energy of each face and its closed-form derivatives (differentiable torch expressions).
@@ -106,15 +143,11 @@ def membrane_face_terms(len_ref, len_def, area_ref, area_def, mu: float, lam: fl
     # tr G numerator as given; (a^2 + b^2 - c^2) = (M u)_2.
     numerator = u[0] * ut[1] + ut[0] * u[1] - 0.5 * mu_u[2] * mu_ut[2]
     inv_area = 1.0 / area_ref
-    ratio = area_def * inv_area
-    log_det = 2.0 * torch.log(ratio)
-    trace = 0.25 * numerator * inv_area * inv_area
-    value = area_ref * (
-        0.5 * mu * trace + 0.25 * lam * ratio * ratio - (0.5 * mu + 0.25 * lam) * log_det - (mu + 0.25 * lam)
-    )
-    terms = MembraneFaceTerms(value=value)
+    terms = MembraneFaceTerms(value=area_ref * _density_from_differences(x, y, u, mu_u, area_ref, mu, lam))
     if order < 1:
         return terms
+    ratio = area_def * inv_area
+    log_det = 2.0 * torch.log(ratio)
 
     c1, c2, c3, c4 = mu / 4.0, lam / 16.0, (0.5 * mu + 0.25 * lam) / 4.0, (mu + 0.25 * lam) / 4.0
     q = 4.0 * area_ref  # p^(1/2)
