@@ -14,6 +14,7 @@ __all__ = [
     "TopologyMismatchError",
     "InadmissibleNRICError",
     "ConvergenceWarning",
+    "MeshQualityWarning",
 ]
 
 
@@ -43,3 +44,7 @@ class InadmissibleNRICError(NRICError):
 
 class ConvergenceWarning(UserWarning):
     """A solver stopped before reaching its tolerances; the result carries ``success=False``."""
+
+
+class MeshQualityWarning(UserWarning):
+    """A valid mesh has faces that may cost accuracy: slivers (very thin triangles)."""

@@ -48,6 +48,8 @@ __all__ = [
     "load_mesh",
     "load_meshes",
     "validate_mesh",
+    "mesh_quality",
+    "face_shape",
     "check_same_connectivity",
     "save_mesh",
     "atomic_write",
@@ -57,10 +59,13 @@ __all__ = [
 MESH_FORMATS = (".ply", ".obj", ".off", ".stl")
 _WRITABLE = (".ply", ".obj", ".off")
 
-# A face is degenerate when its smallest height is at most DEGENERATE_EPS_FACTOR * eps(coordinate dtype) times
-# the bounding-box diagonal: the level at which rounding the coordinates alone could make a collinear
-# triangle look non-degenerate.
-DEGENERATE_EPS_FACTOR = 64
+# A face is degenerate when its smallest height is at most DEGENERATE_ULPS units in the last place of its own
+# coordinates: below that, rounding the coordinates to the stored precision could have made a collinear
+# triangle look like this one. Thin but real triangles (slivers) pass and are reported (see mesh_quality).
+DEGENERATE_ULPS = 4
+# Faces whose aspect ratio (longest edge over smallest height; 1.15 for an equilateral triangle) exceeds this
+# are slivers: valid, but worth a warning.
+SLIVER_ASPECT_RATIO = 1e3
 
 
 # =========================================================================== loading
@@ -77,8 +82,8 @@ def load_mesh(path, *, name: str | None = None, validate: bool = True, degenerat
         Run :func:`validate_mesh` (default). Parse-level problems (missing file, unknown format, counts that
         disagree with the file, non-triangle faces) are raised either way.
     degenerate_rtol : float, optional
-        Relative tolerance of the zero-area check (see :func:`validate_mesh`); the default follows the
-        precision the file stores the coordinates in.
+        Tolerance of the zero-area check (see :func:`validate_mesh`); the default follows the precision the
+        file stores the coordinates in. ``0`` refuses only exactly collinear faces.
 
     Returns
     -------
@@ -154,13 +159,14 @@ def load_meshes(paths, *, validate: bool = True, degenerate_rtol: float | None =
         if validate:
             rtol = degenerate_rtol if degenerate_rtol is not None else _default_degenerate_rtol(dtype)
             _check_finite(V, str(path))
-            _check_face_areas(V, topo.faces, str(path), rtol)
+            _check_face_areas(V, topo.faces, str(path), rtol, warn_slivers=True)
         Vs.append(V)
     return np.stack(Vs), F0
 
 
 # =========================================================================== validation
-def validate_mesh(V, F, *, name: str = "mesh", degenerate_rtol: float | None = None) -> Topology:
+def validate_mesh(V, F, *, name: str = "mesh", degenerate_rtol: float | None = None,
+                  warn_slivers: bool = True) -> Topology:
     """Check that ``(V, F)`` is a mesh nric can work with, and return its :class:`~nric.topology.Topology`.
 
     Parameters
@@ -171,8 +177,14 @@ def validate_mesh(V, F, *, name: str = "mesh", degenerate_rtol: float | None = N
         How the mesh is called in error messages (a file name, an argument name).
     degenerate_rtol : float, optional
         A face counts as having zero area when its smallest height (twice its area over its longest edge) is
-        at most ``degenerate_rtol`` times the bounding-box diagonal. Default ``64 * eps`` of ``V``'s dtype
-        (about 1.4e-14 for float64, 7.6e-6 for float32 data).
+        at most ``degenerate_rtol`` times the magnitude of its coordinates (their largest absolute value, or
+        its longest edge if that is larger), i.e. when it is collinear up to rounding of the coordinates.
+        Default ``4 * eps`` of ``V``'s dtype: a few units in the last place (8.9e-16 for float64, 4.8e-7 for
+        float32 data). ``0`` refuses exactly collinear faces only. Thin faces above the threshold
+        (slivers) are accepted; :func:`mesh_quality` counts them and ``warn_slivers`` warns about them.
+    warn_slivers : bool
+        Emit a :class:`~nric.errors.MeshQualityWarning` naming the count and worst aspect ratio of faces with
+        an aspect ratio above :data:`SLIVER_ASPECT_RATIO` (default True).
 
     Returns
     -------
@@ -192,7 +204,7 @@ def validate_mesh(V, F, *, name: str = "mesh", degenerate_rtol: float | None = N
     _check_finite(V, name)
     topo = Topology.from_faces(F, n_vertices=len(V), name=name)
     rtol = degenerate_rtol if degenerate_rtol is not None else _default_degenerate_rtol(V.dtype)
-    _check_face_areas(V, topo.faces, name, rtol)
+    _check_face_areas(V, topo.faces, name, rtol, warn_slivers)
     return topo
 
 
@@ -200,7 +212,7 @@ def _default_degenerate_rtol(dtype) -> float:
     dtype = np.dtype(dtype)
     if not np.issubdtype(dtype, np.floating):
         dtype = np.dtype(np.float64)
-    return DEGENERATE_EPS_FACTOR * float(np.finfo(dtype).eps)
+    return DEGENERATE_ULPS * float(np.finfo(dtype).eps)
 
 
 def _as_positions(V, name: str) -> np.ndarray:
@@ -222,21 +234,63 @@ def _check_finite(V: np.ndarray, name: str) -> None:
         )
 
 
-def _check_face_areas(V: np.ndarray, F: np.ndarray, name: str, rtol: float) -> None:
+def face_shape(V, F):
+    """``(smallest_height, longest_edge, coordinate_scale)`` of every face, each ``(n_faces,)`` float64.
+
+    ``coordinate_scale`` is the largest absolute coordinate of the face's corners, or its longest edge if that
+    is larger: the magnitude whose last bits rounding can change.
+    """
     V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F)
     a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
     double_area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
     longest = np.sqrt(np.max(np.stack([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)]), 0))
     height = np.divide(double_area, longest, out=np.zeros_like(double_area), where=longest > 0)
-    diagonal = float(np.linalg.norm(V.max(0) - V.min(0)))
-    bad = np.flatnonzero(height <= rtol * diagonal)
+    scale = np.maximum(np.abs(np.stack([a, b, c], 1)).max(axis=(1, 2)), longest)
+    return height, longest, scale
+
+
+def mesh_quality(V, F) -> dict:
+    """Triangle quality of a mesh: ``n_slivers`` (aspect ratio above :data:`SLIVER_ASPECT_RATIO`),
+    ``worst_aspect_ratio`` (longest edge over smallest height), ``worst_face`` (its index) and
+    ``min_height_ulps`` (the smallest height in units of its face's coordinate rounding, float64)."""
+    height, longest, scale = face_shape(V, F)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        aspect = np.where(height > 0, longest / np.where(height > 0, height, 1.0), np.inf)
+    worst = int(np.argmax(aspect)) if len(aspect) else -1
+    ulps = height / (np.finfo(np.float64).eps * np.where(scale > 0, scale, 1.0))
+    return {
+        "n_slivers": int(np.count_nonzero(aspect > SLIVER_ASPECT_RATIO)),
+        "worst_aspect_ratio": float(aspect[worst]) if worst >= 0 else 0.0,
+        "worst_face": worst,
+        "min_height_ulps": float(ulps.min()) if len(ulps) else np.inf,
+    }
+
+
+def _check_face_areas(V: np.ndarray, F: np.ndarray, name: str, rtol: float, warn_slivers: bool = False) -> None:
+    height, longest, scale = face_shape(V, F)
+    bad = np.flatnonzero((height <= rtol * scale) | ~(height > 0))
     if len(bad):
         f = int(bad[0])
         raise MeshValidationError(
             f"{name}: face {f} {F[f].tolist()} has zero area: its smallest height {height[f]:.3g} is at most "
-            f"{rtol:.3g} x the bounding-box diagonal {diagonal:.6g}; expected non-degenerate triangles "
-            f"({len(bad)} such faces)"
+            f"{rtol:.3g} x the magnitude {scale[f]:.6g} of its coordinates (collinear up to rounding); expected "
+            f"non-degenerate triangles ({len(bad)} such faces; degenerate_rtol=0 refuses exactly collinear "
+            "faces only)"
         )
+    if warn_slivers:
+        with np.errstate(divide="ignore"):
+            aspect = longest / height
+        slivers = np.flatnonzero(aspect > SLIVER_ASPECT_RATIO)
+        if len(slivers):
+            import warnings
+
+            from .errors import MeshQualityWarning
+
+            worst = int(slivers[np.argmax(aspect[slivers])])
+            warnings.warn(f"{name}: {len(slivers)} sliver faces (aspect ratio above {SLIVER_ASPECT_RATIO:g}); the "
+                          f"worst is face {worst} with aspect ratio {aspect[worst]:.3g}", MeshQualityWarning,
+                          stacklevel=3)
 
 
 # =========================================================================== readers

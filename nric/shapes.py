@@ -20,6 +20,12 @@ __all__ = [
     "roll",
     "bend",
     "twist",
+    "capsule",
+    "bend_limb",
+    "scan_patch",
+    "scan_expression",
+    "sliver_sheet",
+    "jitter",
 ]
 
 
@@ -145,3 +151,151 @@ def twist(V, angle: float = np.pi / 2, axis: int = 2):
     out[:, a] = np.cos(t) * V[:, a] - np.sin(t) * V[:, b]
     out[:, b] = np.sin(t) * V[:, a] + np.cos(t) * V[:, b]
     return out
+
+
+def capsule(n_around: int = 32, n_rings: int = 40, radius: float = 0.25, length: float = 2.0):
+    """Closed tube along z with hemispherical caps (genus 0), ``n_around * (n_rings - 1) + 2`` vertices.
+
+    Rings are spaced evenly in arc length along the profile (cap quarter circle, straight side, cap), so the
+    faces are close to equilateral-ish quads split in two; the poles are single vertices with a fan.
+    """
+    if n_around < 3 or n_rings < 3:
+        raise ValueError(f"capsule needs n_around >= 3 and n_rings >= 3, got {n_around}, {n_rings}")
+    side = max(length - 2 * radius, 0.0)
+    cap = 0.5 * np.pi * radius
+    total = 2 * cap + side
+    t = total * np.arange(1, n_rings) / n_rings  # arc length from the south pole, poles excluded
+    in_south, in_north = t < cap, t > cap + side
+    ang_s = t / radius
+    ang_n = (total - t) / radius
+    r = np.where(in_south, radius * np.sin(ang_s), np.where(in_north, radius * np.sin(ang_n), radius))
+    z = np.where(in_south, radius * (1 - np.cos(ang_s)),
+                 np.where(in_north, radius + side + radius * np.cos(ang_n), t - cap + radius))
+    phi = 2 * np.pi * np.arange(n_around) / n_around
+    ring = np.stack([np.outer(r, np.cos(phi)), np.outer(r, np.sin(phi)), np.repeat(z[:, None], n_around, 1)], -1)
+    V = np.concatenate([[[0.0, 0.0, 0.0]], ring.reshape(-1, 3), [[0.0, 0.0, total - 2 * cap + 2 * radius]]])
+    n_ring = n_rings - 1
+    south, north = 0, 1 + n_ring * n_around
+    j = np.arange(n_around)
+    jn = (j + 1) % n_around
+    faces = [np.stack([np.full(n_around, south), 1 + jn, 1 + j], 1)]  # CCW seen from below (outside)
+    for k in range(n_ring - 1):  # loop over rings (not over faces): quads between ring k and k + 1
+        a, b = 1 + k * n_around + j, 1 + k * n_around + jn
+        c, d = a + n_around, b + n_around
+        faces += [np.stack([a, b, d], 1), np.stack([a, d, c], 1)]
+    top = 1 + (n_ring - 1) * n_around
+    faces.append(np.stack([np.full(n_around, north), top + j, top + jn], 1))
+    return V, np.concatenate(faces).astype(np.int64)
+
+
+def bend_limb(V, angle: float = 2 * np.pi / 3, joint: float = 1.2, width: float = 0.6, axis: int = 2,
+              towards: int = 1):
+    """Bend the part of a shape beyond ``joint`` (along ``axis``) by ``angle``, like a limb at an elbow.
+
+    Below ``joint`` nothing moves (bit for bit); over ``[joint, joint + width]`` the centre line follows a
+    circular arc (isometric along it), beyond that the limb turns rigidly. The bend turns ``axis`` towards
+    ``towards``; the cross-section must be thinner than ``width / angle`` on the inner side.
+    """
+    V = np.asarray(V, float)
+    out = V.copy()
+    s = V[:, axis] - joint
+    y = V[:, towards]
+    if abs(angle) < 1e-12:
+        return out
+    R = width / angle
+    theta = angle * np.clip(s / width, 0.0, 1.0)
+    beyond = np.maximum(s - width, 0.0)
+    moving = s > 0
+    new_t = R * (1 - np.cos(theta)) + y * np.cos(theta) + beyond * np.sin(angle)
+    new_a = joint + R * np.sin(theta) - y * np.sin(theta) + beyond * np.cos(angle)
+    out[moving, towards] = new_t[moving]
+    out[moving, axis] = new_a[moving]
+    return out
+
+
+def scan_patch(n_points: int = 2000, size: float = 100.0, hole: float = 0.3, seed: int = 0,
+               origin=(350.0, -120.0, 900.0)):
+    """An open, irregular, scan-like surface with two boundary loops (a face with an open mouth), in mm.
+
+    Points are a jittered sample of an elliptic disc with an elliptic hole, triangulated by Delaunay, lifted
+    onto a dome with a nose-like bump, and placed at ``origin`` (scanner coordinates: large offsets, so that
+    coordinates are ~1e3 while the shape is ``size`` across). Deterministic for a given ``seed``.
+    """
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(seed)
+    a, b = 0.8, 1.0  # outer ellipse semi-axes (unit shape), hole centred below the middle
+    hc, ha, hb = np.array([0.0, -0.45]), 0.35 * hole / 0.3, 0.12 * hole / 0.3
+    spacing = np.sqrt(np.pi * a * b / n_points)
+    n_outer = int(2 * np.pi * np.sqrt((a * a + b * b) / 2) / spacing)
+    n_inner = max(int(2 * np.pi * np.sqrt((ha * ha + hb * hb) / 2) / spacing), 8)
+    to = 2 * np.pi * (np.arange(n_outer) + 0.3 * rng.uniform(-1, 1, n_outer)) / n_outer
+    ti = 2 * np.pi * (np.arange(n_inner) + 0.3 * rng.uniform(-1, 1, n_inner)) / n_inner
+    outer = np.stack([a * np.cos(to), b * np.sin(to)], 1)
+    inner = hc + np.stack([ha * np.cos(ti), hb * np.sin(ti)], 1)
+    gx, gy = np.meshgrid(np.arange(-a, a, spacing), np.arange(-b, b, spacing))
+    P = np.stack([gx.ravel(), gy.ravel()], 1) + spacing * rng.uniform(-0.35, 0.35, (gx.size, 2))
+    inside = (P[:, 0] / a) ** 2 + (P[:, 1] / b) ** 2 < (1 - 0.6 * spacing) ** 2
+    out_of_hole = ((P[:, 0] - hc[0]) / (ha + 0.6 * spacing)) ** 2 + ((P[:, 1] - hc[1]) / (hb + 0.6 * spacing)) ** 2 > 1
+    P = np.concatenate([outer, inner, P[inside & out_of_hole]])
+    tri = Delaunay(P).simplices
+    cen = P[tri].mean(1)
+    keep = ((cen[:, 0] / a) ** 2 + (cen[:, 1] / b) ** 2 < 1) & (
+        ((cen[:, 0] - hc[0]) / ha) ** 2 + ((cen[:, 1] - hc[1]) / hb) ** 2 > 1)
+    F = tri[keep]
+    d = P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]]
+    flip = d[0][:, 0] * d[1][:, 1] - d[0][:, 1] * d[1][:, 0] < 0
+    F[flip] = F[flip][:, [0, 2, 1]]
+    used = np.unique(F)
+    remap = np.full(len(P), -1)
+    remap[used] = np.arange(len(used))
+    P, F = P[used], remap[F]
+    x, y = P[:, 0], P[:, 1]
+    dome = 0.55 * np.sqrt(np.clip(1.15 - (x / a) ** 2 - (y / b) ** 2, 0, None))
+    nose = 0.25 * np.exp(-((x / 0.16) ** 2 + ((y + 0.05) / 0.3) ** 2))
+    V = np.stack([x, y, dome + nose], 1) * (size / 2) + np.asarray(origin, float)
+    return V, F.astype(np.int64)
+
+
+def scan_expression(V, amount: float = 1.0, size: float = 100.0, origin=(350.0, -120.0, 900.0)):
+    """Another expression of :func:`scan_patch`: the mouth opens and its corners rise (a smooth, local motion)."""
+    V = np.asarray(V, float)
+    P = (V - np.asarray(origin, float)) / (size / 2)
+    x, y = P[:, 0], P[:, 1]
+    around_mouth = np.exp(-((x / 0.45) ** 2 + ((y + 0.45) / 0.3) ** 2))
+    jaw = np.clip(-(y + 0.45) / 0.5, 0, 1) * np.exp(-(x / 0.6) ** 2)
+    dy = amount * (-0.18 * jaw + 0.08 * around_mouth * (x / 0.35) ** 2)
+    dz = amount * (0.05 * around_mouth - 0.06 * jaw)
+    out = P.copy()
+    out[:, 1] += dy
+    out[:, 2] += dz
+    return out * (size / 2) + np.asarray(origin, float)
+
+
+def sliver_sheet(nx: int = 12, ny: int = 12, aspect: float = 1e4, n_slivers: int = 2):
+    """A flat sheet like :func:`grid` with ``n_slivers`` columns ``aspect`` times thinner than the others.
+
+    The triangles of those columns have an aspect ratio of about ``aspect`` (slivers, as scans and
+    simulation output have them), while the sheet stays a valid, consistently oriented mesh.
+    """
+    V, F = grid(nx, ny, width=1.0, height=1.0)
+    widths = np.ones(nx)
+    widths[np.linspace(1, nx - 2, n_slivers).astype(int)] = 1.0 / aspect
+    xs = np.concatenate([[0.0], np.cumsum(widths)])
+    xs /= xs[-1]
+    col = np.arange(len(V)) % (nx + 1)
+    V = V.copy()
+    V[:, 0] = xs[col]
+    return V, F
+
+
+def jitter(V, amount: float = 0.01, seed: int = 0, F=None):
+    """Add Gaussian noise of ``amount`` times the mean edge length (or of the bbox diagonal without ``F``)."""
+    V = np.asarray(V, float)
+    rng = np.random.default_rng(seed)
+    if F is not None:
+        F = np.asarray(F)
+        scale = np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2).mean()
+    else:
+        scale = np.linalg.norm(V.max(0) - V.min(0))
+    return V + amount * scale * rng.standard_normal(V.shape)

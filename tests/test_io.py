@@ -384,3 +384,40 @@ def test_shipped_sets_are_in_correspondence_and_valid():
         if folder == "bar":
             assert topo.summary()["closed"] and topo.genus == 0
         assert not np.allclose(V[0], V[1])  # the set really holds different shapes
+
+
+def test_slivers_are_accepted_counted_and_warned_about(tmp_path):
+    from nric.errors import MeshQualityWarning
+    from nric.io import mesh_quality
+
+    V, F = shapes.sliver_sheet(8, 8, aspect=1e4, n_slivers=2)
+    V = shapes.roll(V, 0.2)
+    for data in (V, V.astype(np.float32)):  # about 40 float32 ulps thick, as in real scans
+        with pytest.warns(MeshQualityWarning, match=r"32 sliver faces .*aspect ratio [0-9.]+e\+03"):
+            validate_mesh(data, F, name="sheet")
+    quality = mesh_quality(V, F)
+    assert quality["n_slivers"] == 32 and 5e3 < quality["worst_aspect_ratio"] < 2e4
+    path = tmp_path / "sheet.ply"
+    save_mesh(path, V.astype(np.float32).astype(np.float64), F)
+    with pytest.warns(MeshQualityWarning):
+        W, _ = load_mesh(path)
+    assert W.shape == V.shape
+
+
+def test_zero_area_check_scales_with_the_coordinates_not_the_bounding_box():
+    # A mesh far from the origin (scanner coordinates): rounding lives at the scale of the coordinates.
+    V, F = shapes.grid(3, 3)
+    W = V + np.array([1e3, -2e3, 5e2])
+    i, j, k = F[4]
+    W[k] = 0.5 * (W[i] + W[j])
+    W[k, 2] += 2e-13  # a few float64 ulps of a coordinate of 2e3: collinear up to rounding
+    with pytest.raises(MeshValidationError, match="collinear up to rounding"):
+        validate_mesh(W, F)
+    W[k, 2] += 1e-10  # a thin but real triangle at this precision
+    with pytest.warns(UserWarning, match="sliver"):
+        validate_mesh(W, F)
+    validate_mesh(W, F, warn_slivers=False)
+    exact = V.copy()
+    exact[k] = 0.5 * (exact[i] + exact[j])
+    with pytest.raises(MeshValidationError, match="has zero area"):
+        validate_mesh(exact, F, degenerate_rtol=0)
