@@ -11,6 +11,7 @@ nodal_shell_energy one-shot functional form of NodalShellEnergy
 
 Pieces
 ------
+element_energies   membrane energy of every face and bending energy of every edge (for pictures)
 EnergyDerivatives  value, gradients and Hessian triplets of a batch of pairs
 HESSIAN_BLOCKS     ``('ref_ref', 'ref_def', 'def_def')``
 membrane_face_terms, bending_hinge_terms, hinge_weight_terms, hinge_edges
@@ -18,6 +19,7 @@ membrane_face_terms, bending_hinge_terms, hinge_weight_terms, hinge_edges
 """
 
 from .bending import bending_hinge_terms, hinge_edges, hinge_weight_terms
+from .elements import element_energies
 from .membrane import membrane_face_terms
 from .nodal import NodalEnergy, NodalShellEnergy, nodal_shell_energy
 from .quadratic import QuadraticEnergy
@@ -34,6 +36,7 @@ __all__ = [
     "EnergyDerivatives",
     "HESSIAN_BLOCKS",
     "DEGENERATE_AREA_RATIO",
+    "element_energies",
     "membrane_face_terms",
     "bending_hinge_terms",
     "hinge_weight_terms",
