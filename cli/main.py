@@ -35,7 +35,7 @@ __all__ = [
 ]
 
 PROG = "nric"
-COMMAND_MODULES = ("commands_core", "commands_interpolate", "view")
+COMMAND_MODULES = ("commands_core", "commands_interpolate", "view", "plot")
 THREADS_ENV = "NRIC_NUM_THREADS"
 
 log = logging.getLogger("nric.cli")

@@ -1,12 +1,19 @@
-"""``nric-view`` (and ``nric view``): look at meshes, their NRIC and interpolation frames in polyscope.
+"""``nric-view`` (and ``nric view``): look at meshes and interpolations in polyscope, or render pictures of them.
 
-``nric-view A.ply B.ply``          the meshes side by side, dihedral angles painted on the edges;
-``nric-view --frames out/plate``   ``frame_000.ply, frame_001.ply, ...`` as one animated mesh with a frame
-                                   slider and a play button;
-``--edges lengths|none``           another per-edge quantity, or none;
-``--screenshot FILE``              render one image (of ``--frame K``) and exit.
+``nric-view A.ply B.ply``                   the meshes side by side, dihedral angles painted on the edges;
+``nric-view --frames out/plate``            ``frame_000.ply, frame_001.ply, ...`` as one animated mesh with a
+                                            frame slider and a play button;
+``--compare out/plate_linear``              a second sequence beside the first on the same time slider;
+``--quantity Q``                            what is painted (see :mod:`nric_cli.quantities`: NRIC values,
+                                            step energies, step changes, the NRIC blend's violation), with one
+                                            colour range for all frames and both sequences;
+``--screenshot FILE.png``                   render ``--frame K`` to a picture and exit;
+``--filmstrip FILE.png [--frames-shown N]`` a row of N frames (a second row for ``--compare``) and exit.
 
-polyscope is imported on first use; without it the viewer raises an ImportError naming the ``viz`` extra.
+Pictures need no screen: polyscope's headless EGL backend is tried first (:mod:`nric_cli.render`). The
+camera is fitted once to every frame of every sequence, so frames of a strip compare; the ground grid is off
+unless ``--ground``. polyscope is imported on first use; without it the viewer raises an ImportError naming
+the ``viz`` extra.
 
 Per-edge data and polyscope's edge order: polyscope numbers edges in order of first appearance while walking
 every face's half-edges ``F[f, m] -> F[f, m + 1]``; nric numbers them in the canonical sorted order of
@@ -18,18 +25,24 @@ from __future__ import annotations
 
 import logging
 import re
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .main import LOGGING_FLAGS, ArgumentParser, UserError, add_command, configure_torch_threads, run
+from .quantities import QUANTITIES
+from .render import BACKENDS
 
-__all__ = ["EDGE_QUANTITIES", "Viewer", "edge_permutation", "frame_paths", "import_polyscope", "main"]
+__all__ = ["QUANTITY_CHOICES", "Viewer", "edge_permutation", "frame_paths", "import_polyscope", "main"]
 
 log = logging.getLogger("nric.cli")
 
 EXTRA_HINT = "pip install nric[viz]"
-EDGE_QUANTITIES = ("dihedrals", "lengths", "none")
-BACKENDS = ("auto", "openGL3_glfw", "openGL3_egl", "openGL_mock")
+QUANTITY_CHOICES = (*QUANTITIES, "none")
+SCREENSHOT_SIZE = (1280, 720)
+TILE_SIZE = (480, 360)
+DEFAULT_FRAMES_SHOWN = 5
 _FRAME_NAME = re.compile(r"frame_(\d+)\.ply$")
+_SIZE = re.compile(r"(\d+)x(\d+)")
 
 
 def import_polyscope():
@@ -82,91 +95,145 @@ def frame_paths(folder) -> list:
     return [p for _, p in sorted(numbered)]
 
 
+@dataclass
+class ShownSequence:
+    """One registered mesh and its frames.
+
+    Attributes
+    ----------
+    name : str
+        polyscope structure name (unique), also the label in pictures.
+    frames : (n_frames, n_vertices, 3) float64 array
+        Positions as loaded (the structure is translated, the data is not).
+    topo : Topology
+    structure : polyscope SurfaceMesh
+    quantity : SequenceQuantity or None
+    offset : (3,) float array
+        Translation applied to the structure (side by side).
+    """
+
+    name: str
+    frames: object
+    topo: object
+    structure: object
+    quantity: object = None
+    offset: object = field(default=None)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frames)
+
+
 class Viewer:
-    """Meshes registered with polyscope, each with one or more frames of positions over the same faces.
+    """Sequences of shapes registered with polyscope, a quantity painted on them, one time slider.
 
     Parameters
     ----------
     meshes : sequence of (name, V, F)
-        ``V`` is ``(n_vertices, 3)`` for a still mesh or ``(n_frames, n_vertices, 3)`` for an animation;
+        ``V`` is ``(n_vertices, 3)`` for a still mesh or ``(n_frames, n_vertices, 3)`` for a sequence;
         ``F`` is ``(n_faces, 3)``. Meshes must be valid (see :func:`nric.io.validate_mesh`).
-    edge_quantity : {'dihedrals', 'lengths', 'none'}
-        Per-edge NRIC values painted on the edges.
+    quantity : str
+        One of :data:`QUANTITY_CHOICES` (see :mod:`nric_cli.quantities`).
     side_by_side : bool
         Shift meshes along x so they do not overlap (default); else draw them in place.
     backend : str
-        polyscope backend; ``'openGL_mock'`` renders nothing and needs no screen (tests).
+        polyscope backend (see :func:`nric_cli.render.start_polyscope`); ``'openGL_mock'`` renders nothing
+        and needs no screen (tests).
+    window : bool
+        An interactive window will be shown (else only pictures are rendered, headless where possible).
+    ground : bool
+        Show polyscope's ground plane.
+    energy : dict, optional
+        ``bending_weight``, ``mu``, ``lam`` of the shell energy for the energy quantities.
+
+    Notes
+    -----
+    Sequences of different lengths share the time slider by normalised time: at slider frame ``k`` of
+    ``n_frames`` a sequence of ``m`` frames shows frame ``round(k (m - 1) / (n_frames - 1))``.
     """
 
-    def __init__(self, meshes, *, edge_quantity: str = "dihedrals", side_by_side: bool = True,
-                 backend: str = "auto"):
+    def __init__(self, meshes, *, quantity: str = "dihedrals", side_by_side: bool = True, backend: str = "auto",
+                 window: bool = True, ground: bool = False, energy: dict | None = None):
         import numpy as np
 
-        from nric.coords import to_nric
         from nric.topology import Topology
 
-        if edge_quantity not in EDGE_QUANTITIES:
-            raise ValueError(f"edge_quantity: expected one of {EDGE_QUANTITIES}, got {edge_quantity!r}")
+        from .quantities import common_range, sequence_quantity
+        from .render import start_polyscope
+
+        if quantity not in QUANTITY_CHOICES:
+            raise ValueError(f"quantity: expected one of {QUANTITY_CHOICES}, got {quantity!r}")
         if not meshes:
             raise ValueError("meshes: expected at least one mesh, got none")
         self.ps = import_polyscope()
         self.psim = self.ps.imgui
-        if not self.ps.is_initialized():
-            if backend == "openGL_mock":  # tests and scripts: leave no .polyscope.ini / imgui.ini behind
-                self.ps.set_use_prefs_file(False)
-            self.ps.init(backend)
+        self.backend = start_polyscope(self.ps, backend, window=window)
         self.ps.remove_all_structures()
         self.ps.clear_user_callback()
-        self.edge_quantity = edge_quantity
+        self.ps.set_ground_plane_mode("tile_reflection" if ground else "none")
+        self.quantity = quantity
         self.items = []
+        self._label = None
         offset = 0.0
         gap = 0.1 * max(_diagonal(np.asarray(V)) for _, V, _ in meshes)
+        names = set()
         for name, V, F in meshes:  # loop over meshes, not over mesh elements
             frames = np.asarray(V, dtype=np.float64)
             frames = frames[None] if frames.ndim == 2 else frames
+            name = _unique(name, names)
             topo = Topology.from_faces(F, frames.shape[1], name=name)
             structure = self.ps.register_surface_mesh(name, frames[0], np.asarray(topo.faces))
             structure.set_edge_permutation(edge_permutation(topo))
+            shift = np.zeros(3)
             if side_by_side and len(meshes) > 1:
                 lo, hi = frames.reshape(-1, 3).min(0), frames.reshape(-1, 3).max(0)
-                structure.translate(np.array([offset - lo[0], 0.0, 0.0]))
+                shift[0] = offset - lo[0]
+                structure.translate(shift)
                 offset += hi[0] - lo[0] + gap
             values = None
-            if edge_quantity != "none":
-                z = to_nric(frames, topo)
-                values = z[:, : topo.n_edges] if edge_quantity == "lengths" else z[:, topo.n_edges :]
-            self.items.append({"name": name, "frames": frames, "topo": topo, "structure": structure,
-                               "values": values})
-        self.n_frames = max(len(item["frames"]) for item in self.items)
+            if quantity != "none":
+                values = sequence_quantity(quantity, frames, topo, **(energy or {}))
+            self.items.append(ShownSequence(name, frames, topo, structure, values, shift))
+        self.vminmax = None
+        if quantity != "none":
+            self.vminmax = common_range(item.quantity for item in self.items)
+            if self.vminmax[1] - self.vminmax[0] <= 1e-6 * max(abs(self.vminmax[0]), 1.0):
+                log.warning("%s is zero on every frame shown (a single frame has no step): the colours say nothing",
+                            quantity)
+        self.n_frames = max(item.n_frames for item in self.items)
         self.frame = 0
         self.playing = False
+        self.camera = None
         self.set_frame(0)
-        if self.n_frames > 1:
+        self.fit_camera()
+        if window and self.n_frames > 1:
             self.ps.set_user_callback(self._callback)
 
+    # ------------------------------------------------------------------ frames and colours
+    def local_frame(self, item: ShownSequence, k: int) -> int:
+        """The frame of ``item`` shown at slider frame ``k`` (see the class notes)."""
+        if self.n_frames == 1 or item.n_frames == 1:
+            return 0
+        return int(round(k * (item.n_frames - 1) / (self.n_frames - 1)))
+
     def set_frame(self, k: int) -> None:
-        """Show frame ``k`` (meshes with fewer frames show their last one)."""
+        """Show slider frame ``k`` on every sequence."""
         if not 0 <= k < self.n_frames:
             raise ValueError(f"frame: expected 0 <= frame < {self.n_frames}, got {k}")
         self.frame = int(k)
         for item in self.items:
-            j = min(self.frame, len(item["frames"]) - 1)
-            if len(item["frames"]) > 1:
-                item["structure"].update_vertex_positions(item["frames"][j])
-            if item["values"] is not None:
-                self._paint_edges(item, j)
+            j = self.local_frame(item, self.frame)
+            if item.n_frames > 1:
+                item.structure.update_vertex_positions(item.frames[j])
+            if item.quantity is not None:
+                self._paint(item, j)
 
-    def _paint_edges(self, item, j: int) -> None:
-        import numpy as np
-
-        values = item["values"]
-        if self.edge_quantity == "dihedrals":
-            bound = float(np.abs(values).max()) or 1.0  # one colour scale for all frames
-            style = dict(datatype="symmetric", cmap="coolwarm", vminmax=(-bound, bound))
-        else:
-            style = dict(datatype="standard", cmap="viridis", vminmax=(float(values.min()), float(values.max())))
-        item["structure"].add_scalar_quantity(self.edge_quantity, values[j], defined_on="edges", enabled=True,
-                                              **style)
+    def _paint(self, item: ShownSequence, j: int, colorbar: bool = False) -> None:
+        q = item.quantity
+        style = dict(datatype="symmetric", cmap="coolwarm") if q.symmetric else dict(datatype="standard",
+                                                                                      cmap="viridis")
+        item.structure.add_scalar_quantity(q.name, q.values[j], defined_on=q.defined_on, enabled=True,
+                                           vminmax=self.vminmax, onscreen_colorbar_enabled=colorbar, **style)
 
     def _callback(self) -> None:
         changed, k = self.psim.SliderInt("frame", self.frame, 0, self.n_frames - 1)
@@ -176,16 +243,132 @@ class Viewer:
         if self.playing:
             self.set_frame((self.frame + 1) % self.n_frames)
 
-    def screenshot(self, path) -> Path:
-        """Render the current frame to an image file (format from the suffix, e.g. ``.png``)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.ps.screenshot(str(path), transparent_bg=False)
-        return path
+    # ------------------------------------------------------------------ camera
+    def positions(self):
+        """``(n, 3)`` every position of every frame of every sequence, as placed in the scene."""
+        import numpy as np
+
+        return np.concatenate([(item.frames + item.offset).reshape(-1, 3) for item in self.items])
+
+    def fit_camera(self, aspect: float | None = None) -> None:
+        """Point the view at every frame of every sequence (one camera for the whole sequence)."""
+        import numpy as np
+
+        from .render import apply_camera, fit_camera
+
+        if aspect is None:
+            width, height = self.ps.get_window_size()
+            aspect = width / height if width and height else 16 / 9
+        first = self.items[0]
+        P = first.frames[0][np.asarray(first.topo.faces)]
+        vector_area = 0.5 * np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+        normals = vector_area.sum(0)
+        area = float(np.linalg.norm(vector_area, axis=1).sum())
+        hint = normals if np.linalg.norm(normals) > 0.05 * area else None  # closed surfaces face every way
+        self.camera = fit_camera(self.positions(), aspect=aspect, normals=hint)
+        apply_camera(self.ps, self.camera)
+
+    # ------------------------------------------------------------------ pictures
+    def _render(self, width: int, height: int, label: str | None = None):
+        """The current view as an ``(height, width, 3)`` uint8 image, with ``label`` written top left."""
+        self._label = label
+        self.ps.set_build_gui(False)
+        try:
+            image = self.ps.screenshot_to_buffer(transparent_bg=False, include_UI=True)
+        finally:
+            self.ps.set_build_gui(True)
+            self._label = None
+        return _rgb(image, width, height)
+
+    def _draw_label(self) -> None:
+        if self._label is None:
+            return
+        psim = self.psim
+        psim.SetNextWindowPos((8, 6))
+        flags = (psim.ImGuiWindowFlags_NoDecoration | psim.ImGuiWindowFlags_NoBackground
+                 | psim.ImGuiWindowFlags_AlwaysAutoResize | psim.ImGuiWindowFlags_NoInputs)
+        psim.Begin("##nric-label", True, flags)
+        psim.TextColored((0.1, 0.1, 0.1, 1.0), self._label)
+        psim.End()
+
+    def _colorbar(self, width: int, height: int):
+        """The colour bar with its title and ticks, cropped from a render that shows nothing else."""
+        from .render import Camera, apply_camera, crop_to_content
+
+        item = next((it for it in self.items if it.quantity is not None), None)
+        if item is None:
+            return None
+        camera = self.camera
+        self._paint(item, self.local_frame(item, self.frame), colorbar=True)
+        apply_camera(self.ps, Camera(camera.position, 2 * camera.position - camera.target, camera.up))  # look away
+        try:
+            image = self._render(width, height)
+        finally:
+            apply_camera(self.ps, camera)
+            self._paint(item, self.local_frame(item, self.frame))
+        return crop_to_content(image)
+
+    def _picture_setup(self, width: int, height: int) -> None:
+        self.ps.set_window_size(width, height)
+        self.ps.clear_user_callback()
+        self.ps.set_user_callback(self._draw_label)
+        self.fit_camera(width / height)
+
+    def picture(self, k: int, size=SCREENSHOT_SIZE):
+        """Slider frame ``k`` of the scene as laid out, with the colour bar on the right: ``(h, w, 3)`` uint8."""
+        from .render import tile
+
+        width, height = size
+        self._picture_setup(width, height)
+        self.set_frame(k)
+        label = None if len(self.items) > 1 else self._tile_label(self.items[0], k)
+        image = self._render(width, height, label)
+        return tile([[image]], side=self._colorbar(width, height), gap=0)
+
+    def filmstrip(self, frames, size=TILE_SIZE):
+        """Slider frames ``frames`` left to right, one row per sequence, one camera, one colour bar."""
+        from .render import tile
+
+        width, height = size
+        self._picture_setup(width, height)
+        rows = []
+        for item in self.items:  # loop over the (one or two) sequences
+            for other in self.items:
+                other.structure.set_enabled(other is item)
+            row = []
+            for k in frames:
+                self.set_frame(k)
+                row.append(self._render(width, height, self._tile_label(item, k)))
+            rows.append(row)
+        for item in self.items:
+            item.structure.set_enabled(True)
+        return tile(rows, side=self._colorbar(width, height))
+
+    def _tile_label(self, item: ShownSequence, k: int) -> str:
+        j = self.local_frame(item, k)
+        return f"{item.name}   frame {j} of {item.n_frames - 1}" if item.n_frames > 1 else item.name
 
     def show(self, n_frames: int | None = None) -> None:
         """Open the window until it is closed (or for ``n_frames`` rendered frames)."""
         self.ps.show(n_frames)
+
+
+def _unique(name: str, taken: set) -> str:
+    candidate, i = name, 2
+    while candidate in taken:
+        candidate, i = f"{name} [{i}]", i + 1
+    taken.add(candidate)
+    return candidate
+
+
+def _rgb(image, width: int, height: int):
+    """``(height, width, 3)`` uint8 of a polyscope buffer (the mock backend returns an empty one: white)."""
+    import numpy as np
+
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[:2] != (height, width):
+        return np.full((height, width, 3), 255, np.uint8)
+    return np.ascontiguousarray(image[..., :3])
 
 
 def _diagonal(V) -> float:
@@ -196,19 +379,47 @@ def _diagonal(V) -> float:
 
 
 # --------------------------------------------------------------------------- command line
+def _size(text: str):
+    match = _SIZE.fullmatch(text.strip())
+    if not match or not all(16 <= int(v) <= 8192 for v in match.groups()):
+        raise UserError(f"--size: expected WIDTHxHEIGHT in pixels (16 to 8192 each), e.g. 1280x720, got {text!r}")
+    return int(match.group(1)), int(match.group(2))
+
+
 def _add_arguments(parser) -> None:
     parser.add_argument("meshes", metavar="MESH", type=Path, nargs="*", help="mesh files to show")
     parser.add_argument("--frames", metavar="DIR", type=Path,
                         help="show DIR/frame_000.ply, frame_001.ply, ... as one animated mesh")
     parser.add_argument("--animate", action="store_true",
                         help="show the MESH files as the frames of one animation (same connectivity)")
-    parser.add_argument("--edges", choices=EDGE_QUANTITIES, default="dihedrals",
-                        help="per-edge quantity painted on the edges (default: %(default)s)")
-    parser.add_argument("--frame", metavar="K", type=int, default=0, help="frame shown first (default 0)")
+    parser.add_argument("--compare", metavar="DIR2", type=Path,
+                        help="a second frames folder beside the first, on the same time slider")
+    parser.add_argument("--quantity", "--edges", dest="quantity", choices=QUANTITY_CHOICES, default="dihedrals",
+                        metavar="Q", help="painted on the surface, one colour range for all frames: "
+                        + ", ".join(QUANTITY_CHOICES) + " (default: %(default)s)")
+    parser.add_argument("--frame", metavar="K", type=int, default=0,
+                        help="frame shown first, or by --screenshot (default 0)")
     parser.add_argument("--overlay", action="store_true", help="draw meshes in place instead of side by side")
-    parser.add_argument("--screenshot", metavar="FILE", type=Path, help="render one image to FILE and exit")
+    pictures = parser.add_mutually_exclusive_group()
+    pictures.add_argument("--screenshot", metavar="FILE", type=Path,
+                          help="render frame K to FILE (.png) and exit; needs no screen")
+    pictures.add_argument("--filmstrip", metavar="FILE", type=Path,
+                          help="render a row of frames (a second row for --compare) to FILE (.png) and exit")
+    parser.add_argument("--frames-shown", metavar="N", type=int,
+                        help=f"frames in the filmstrip, evenly spaced, first and last included "
+                             f"(default {DEFAULT_FRAMES_SHOWN} or all if fewer)")
+    parser.add_argument("--size", metavar="WxH", type=str,
+                        help=f"picture size in pixels (default {SCREENSHOT_SIZE[0]}x{SCREENSHOT_SIZE[1]}; for "
+                             f"--filmstrip the size of one frame, default {TILE_SIZE[0]}x{TILE_SIZE[1]})")
+    parser.add_argument("--ground", action="store_true", help="show the ground plane (off by default)")
+    parser.add_argument("--bending-weight", type=float, default=None,
+                        help="shell energy for the energy quantities (default: from DIR/report.json, else 1e-3)")
+    parser.add_argument("--mu", type=float, default=None, help="membrane mu (default: from the report, else 1)")
+    parser.add_argument("--lambda", dest="lam", type=float, default=None,
+                        help="membrane lambda (default: from the report, else 1)")
     parser.add_argument("--backend", choices=BACKENDS, default="auto",
-                        help="polyscope backend (openGL_mock renders nothing: for tests)")
+                        help="polyscope backend (default: EGL for pictures, a window otherwise; "
+                             "openGL_mock renders nothing: for tests)")
 
 
 def add_parsers(subparsers) -> None:
@@ -217,9 +428,78 @@ def add_parsers(subparsers) -> None:
     _add_arguments(parser)
 
 
-def handle_view(args) -> int:
+def _check_arguments(args) -> None:
     if bool(args.meshes) == bool(args.frames):
         raise UserError("give either MESH files or --frames DIR")
+    if args.compare is not None and not (args.frames or args.animate):
+        raise UserError("--compare DIR2 needs a sequence to compare with: --frames DIR or --animate MESH ...")
+    if args.frames_shown is not None and args.filmstrip is None:
+        raise UserError("--frames-shown needs --filmstrip FILE")
+    if args.size is not None and not (args.screenshot or args.filmstrip):
+        raise UserError("--size needs --screenshot FILE or --filmstrip FILE")
+    for flag, path in (("--screenshot", args.screenshot), ("--filmstrip", args.filmstrip)):
+        if path is not None and path.suffix.lower() != ".png":
+            raise UserError(f"{flag}: expected a .png file name, got {str(path)!r}")
+    import math
+
+    for flag, value in (("--bending-weight", args.bending_weight), ("--mu", args.mu), ("--lambda", args.lam)):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise UserError(f"{flag}: expected a finite non-negative number, got {value}")
+    if args.mu is not None and args.mu == 0:
+        raise UserError("--mu: expected a positive number, got 0")
+
+
+def _energy(args, folders) -> dict:
+    """Shell energy settings: the flags, else the first report found in ``folders``, else the defaults."""
+    from .reports import energy_settings, read_report
+
+    found = {}
+    for folder in folders:
+        path = Path(folder) / "report.json"
+        if path.is_file():
+            try:
+                found = energy_settings(read_report(path))
+            except (UserError, OSError) as exc:
+                log.warning("ignoring %s: %s", path, exc)
+                continue
+            if found:
+                log.debug("energy settings from %s: %s", path, found)
+                break
+    given = {"bending_weight": args.bending_weight, "mu": args.mu, "lam": args.lam}
+    return {**{"bending_weight": 1e-3, "mu": 1.0, "lam": 1.0}, **found,
+            **{k: v for k, v in given.items() if v is not None}}
+
+
+def _sequence_name(folder: Path) -> str:
+    from .reports import read_report
+
+    name = folder.resolve().name or str(folder)
+    path = folder / "report.json"
+    if path.is_file():
+        try:
+            method = read_report(path).get("method")
+        except (UserError, OSError):
+            method = None
+        if isinstance(method, str):
+            name = f"{name} ({method})"
+    return name
+
+
+def _shown_frames(n_frames: int, n_shown: int | None):
+    import numpy as np
+
+    if n_shown is None:
+        n_shown = min(n_frames, DEFAULT_FRAMES_SHOWN)
+    if not 1 <= n_shown <= n_frames:
+        raise UserError(f"--frames-shown: expected 1 to {n_frames} (the sequence has {n_frames} frames), "
+                        f"got {n_shown}")
+    if n_shown == 1:
+        return [0]
+    return [int(k) for k in np.round(np.linspace(0, n_frames - 1, n_shown)).astype(int)]
+
+
+def handle_view(args) -> int:
+    _check_arguments(args)
     try:
         import_polyscope()
     except ImportError as exc:
@@ -227,21 +507,47 @@ def handle_view(args) -> int:
     configure_torch_threads()
     from nric.io import load_mesh, load_meshes
 
+    inputs = []
     if args.frames or args.animate:
         paths = frame_paths(args.frames) if args.frames else args.meshes
         V, F = load_meshes(paths)
-        name = str(args.frames) if args.frames else f"{paths[0].stem} .. {paths[-1].stem}"
+        name = _sequence_name(args.frames) if args.frames else f"{paths[0].stem} .. {paths[-1].stem}"
         meshes = [(name, V, F)]
+        inputs += paths
         log.info("showing %d frames of %s", len(V), name)
     else:
         meshes = [(str(path), *load_mesh(path)) for path in args.meshes]
-    viewer = Viewer(meshes, edge_quantity=args.edges, side_by_side=not args.overlay, backend=args.backend)
+        inputs += args.meshes
+    if args.compare is not None:
+        paths = frame_paths(args.compare)
+        V, F = load_meshes(paths)
+        meshes.append((_sequence_name(args.compare), V, F))
+        inputs += paths
+        log.info("comparing with %d frames of %s", len(V), args.compare)
+    picture = args.screenshot or args.filmstrip
+    if picture is not None:
+        from nric.io import check_output_path
+
+        picture.parent.mkdir(parents=True, exist_ok=True)
+        check_output_path(picture, inputs=inputs)
+    energy = _energy(args, [p for p in (args.frames, args.compare) if p is not None])
+    viewer = Viewer(meshes, quantity=args.quantity, side_by_side=not (args.overlay or args.filmstrip),
+                    backend=args.backend, window=picture is None, ground=args.ground, energy=energy)
     if not 0 <= args.frame < viewer.n_frames:
         raise UserError(f"--frame must lie in [0, {viewer.n_frames}), got {args.frame}")
-    viewer.set_frame(args.frame)
+    from .render import write_png
+
     if args.screenshot:
-        log.info("wrote %s", viewer.screenshot(args.screenshot))
+        size = _size(args.size) if args.size else SCREENSHOT_SIZE
+        write_png(args.screenshot, viewer.picture(args.frame, size), inputs=inputs)
+        log.info("wrote %s", args.screenshot)
+    elif args.filmstrip:
+        frames = _shown_frames(viewer.n_frames, args.frames_shown)
+        size = _size(args.size) if args.size else TILE_SIZE
+        write_png(args.filmstrip, viewer.filmstrip(frames, size), inputs=inputs)
+        log.info("wrote %s (frames %s)", args.filmstrip, ", ".join(map(str, frames)))
     else:
+        viewer.set_frame(args.frame)
         viewer.show()
     return 0
 
