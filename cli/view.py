@@ -40,6 +40,7 @@ EXTRA_HINT = "pip install nric[viz]"
 QUANTITY_CHOICES = (*QUANTITIES, "none")
 SCREENSHOT_SIZE = (1280, 720)
 TILE_SIZE = (480, 360)
+COLORBAR_WINDOW = (400, 480)
 DEFAULT_FRAMES_SHOWN = 5
 _FRAME_NAME = re.compile(r"frame_(\d+)\.ply$")
 _SIZE = re.compile(r"(\d+)x(\d+)")
@@ -300,10 +301,13 @@ class Viewer:
             return None
         camera = self.camera
         self._paint(item, self.local_frame(item, self.frame), colorbar=True)
-        apply_camera(self.ps, Camera(camera.position, 2 * camera.position - camera.target, camera.up))  # look away
+        # In a window of its own size (polyscope's bar is about 300 pixels high), looking away from the shapes.
+        self.ps.set_window_size(*COLORBAR_WINDOW)
+        apply_camera(self.ps, Camera(camera.position, 2 * camera.position - camera.target, camera.up))
         try:
-            image = self._render(width, height)
+            image = self._render(*COLORBAR_WINDOW)
         finally:
+            self.ps.set_window_size(width, height)
             apply_camera(self.ps, camera)
             self._paint(item, self.local_frame(item, self.frame))
         return crop_to_content(image)
@@ -437,6 +441,8 @@ def _check_arguments(args) -> None:
         raise UserError("--frames-shown needs --filmstrip FILE")
     if args.size is not None and not (args.screenshot or args.filmstrip):
         raise UserError("--size needs --screenshot FILE or --filmstrip FILE")
+    if args.size is not None:
+        _size(args.size)
     for flag, path in (("--screenshot", args.screenshot), ("--filmstrip", args.filmstrip)):
         if path is not None and path.suffix.lower() != ".png":
             raise UserError(f"{flag}: expected a .png file name, got {str(path)!r}")
@@ -501,9 +507,13 @@ def _shown_frames(n_frames: int, n_shown: int | None):
 def handle_view(args) -> int:
     _check_arguments(args)
     try:
-        import_polyscope()
+        ps = import_polyscope()
     except ImportError as exc:
         raise UserError(str(exc)) from exc
+    from .render import start_polyscope
+
+    picture = args.screenshot or args.filmstrip
+    start_polyscope(ps, args.backend, window=picture is None)  # fail before loading anything
     configure_torch_threads()
     from nric.io import load_mesh, load_meshes
 
@@ -514,27 +524,28 @@ def handle_view(args) -> int:
         name = _sequence_name(args.frames) if args.frames else f"{paths[0].stem} .. {paths[-1].stem}"
         meshes = [(name, V, F)]
         inputs += paths
-        log.info("showing %d frames of %s", len(V), name)
     else:
         meshes = [(str(path), *load_mesh(path)) for path in args.meshes]
         inputs += args.meshes
     if args.compare is not None:
         paths = frame_paths(args.compare)
-        V, F = load_meshes(paths)
-        meshes.append((_sequence_name(args.compare), V, F))
+        meshes.append((_sequence_name(args.compare), *load_meshes(paths)))
         inputs += paths
-        log.info("comparing with %d frames of %s", len(V), args.compare)
-    picture = args.screenshot or args.filmstrip
+    n_frames = max(len(V) if V.ndim == 3 else 1 for _, V, _ in meshes)  # the slider's length
+    if not 0 <= args.frame < n_frames:
+        raise UserError(f"--frame must lie in [0, {n_frames}), got {args.frame}")
+    shown = _shown_frames(n_frames, args.frames_shown) if args.filmstrip else None
     if picture is not None:
         from nric.io import check_output_path
 
         picture.parent.mkdir(parents=True, exist_ok=True)
         check_output_path(picture, inputs=inputs)
+    for name, V, _ in meshes:
+        if V.ndim == 3:
+            log.info("showing %d frames of %s", len(V), name)
     energy = _energy(args, [p for p in (args.frames, args.compare) if p is not None])
     viewer = Viewer(meshes, quantity=args.quantity, side_by_side=not (args.overlay or args.filmstrip),
                     backend=args.backend, window=picture is None, ground=args.ground, energy=energy)
-    if not 0 <= args.frame < viewer.n_frames:
-        raise UserError(f"--frame must lie in [0, {viewer.n_frames}), got {args.frame}")
     from .render import write_png
 
     if args.screenshot:
@@ -542,10 +553,9 @@ def handle_view(args) -> int:
         write_png(args.screenshot, viewer.picture(args.frame, size), inputs=inputs)
         log.info("wrote %s", args.screenshot)
     elif args.filmstrip:
-        frames = _shown_frames(viewer.n_frames, args.frames_shown)
         size = _size(args.size) if args.size else TILE_SIZE
-        write_png(args.filmstrip, viewer.filmstrip(frames, size), inputs=inputs)
-        log.info("wrote %s (frames %s)", args.filmstrip, ", ".join(map(str, frames)))
+        write_png(args.filmstrip, viewer.filmstrip(shown, size), inputs=inputs)
+        log.info("wrote %s (frames %s)", args.filmstrip, ", ".join(map(str, shown)))
     else:
         viewer.set_frame(args.frame)
         viewer.show()

@@ -1,8 +1,10 @@
-"""The polyscope viewer under polyscope's ``openGL_mock`` backend (no screen needed)."""
+"""The polyscope viewer under polyscope's ``openGL_mock`` backend (no screen needed): loading, quantities,
+the edge permutation, compare mode, pictures and the command's errors. Real renders: ``test_view_egl.py``."""
 
 from __future__ import annotations
 
 import sys
+import types
 
 import numpy as np
 import pytest
@@ -18,13 +20,31 @@ ps = pytest.importorskip("polyscope", reason="the viewer tests need polyscope (p
 
 import_cli()
 from nric_cli import view  # noqa: E402
+from nric_cli.main import UserError  # noqa: E402
+from nric_cli.quantities import QUANTITIES, common_range, sequence_quantity  # noqa: E402
+from nric_cli.render import start_polyscope  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+MOCK = ["--backend", "openGL_mock"]
+PLATE_A = REPO / "data" / "plate" / "plate_rolledA.ply"
 
 
 @pytest.fixture(autouse=True)
 def _in_tmp(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # polyscope may write preference files into the working folder
+
+
+def _rolling(n_frames=4, amount=0.3):
+    """A grid rolled a little more in every frame: ``(frames, F)``."""
+    V, F = shapes.grid(5, 4)
+    return np.stack([shapes.roll(V, amount * k / (n_frames - 1)) for k in range(n_frames)]), F
+
+
+def _save_frames(folder, frames, F):
+    folder.mkdir(parents=True, exist_ok=True)
+    for k, Vk in enumerate(frames):
+        save_mesh(folder / f"frame_{k:03d}.ply", Vk, F)
+    return folder
 
 
 def _reference_polyscope_order(F):
@@ -52,15 +72,18 @@ def _buffer_values(buffer):
     return np.array([buffer.get_value(i) for i in range(buffer.size())])
 
 
+def _painted(item, name):
+    return _buffer_values(item.structure.get_quantity_buffer(name, "values"))
+
+
 def test_dihedrals_land_on_their_own_edges_inside_polyscope():
     V, F = procedural_meshes()["rolled_grid"]
     topo = Topology.from_faces(F)
     viewer = view.Viewer([("grid", V, F)], backend="openGL_mock")
     viewer.ps.frame_tick()
-    structure = viewer.items[0]["structure"]
-    painted = _buffer_values(structure.get_quantity_buffer("dihedrals", "values"))
+    structure = viewer.items[0].structure
     # polyscope keeps float32 values, stored in our slot order ...
-    assert np.array_equal(painted, to_nric(V, topo)[topo.n_edges:].astype(np.float32))
+    assert np.array_equal(_painted(viewer.items[0], "dihedrals"), to_nric(V, topo)[topo.n_edges:].astype(np.float32))
     # ... and polyscope's per-triangle edge table points each half-edge F[f, m] -> F[f, m+1] at our slot.
     table = _buffer_values(structure.get_buffer("triangleAllEdgeInds")).reshape(len(F), 3, 3)
     expected = np.asarray(topo.face_edges)[:, [2, 0, 1]]
@@ -70,56 +93,288 @@ def test_dihedrals_land_on_their_own_edges_inside_polyscope():
 def test_frames_slider_updates_positions_and_edge_values(tmp_path):
     V, F = shapes.grid(4, 4)
     frames = np.stack([shapes.roll(V, a) for a in (0.0, 0.1, 0.2)])
-    for k, Vk in enumerate(frames):
-        save_mesh(tmp_path / f"frame_{k:03d}.ply", Vk, F)
+    _save_frames(tmp_path, frames, F)
     save_mesh(tmp_path / "frame_010.ply", shapes.roll(V, 0.3), F)  # numeric, not lexical, order
     paths = view.frame_paths(tmp_path)
     assert [p.name for p in paths] == ["frame_000.ply", "frame_001.ply", "frame_002.ply", "frame_010.ply"]
 
     topo = Topology.from_faces(F)
     viewer = view.Viewer([("frames", np.concatenate([frames, shapes.roll(V, 0.3)[None]]), F)],
-                         edge_quantity="lengths", backend="openGL_mock")
+                         quantity="lengths", backend="openGL_mock")
     assert viewer.n_frames == 4
     for k in (2, 3, 0):
         viewer.set_frame(k)
-        painted = _buffer_values(viewer.items[0]["structure"].get_quantity_buffer("lengths", "values"))
-        expected = to_nric(viewer.items[0]["frames"][k], topo)[: topo.n_edges].astype(np.float32)
-        assert np.array_equal(painted, expected)
+        expected = to_nric(viewer.items[0].frames[k], topo)[: topo.n_edges].astype(np.float32)
+        assert np.array_equal(_painted(viewer.items[0], "lengths"), expected)
     viewer.show(3)  # the slider / play callback runs for three mock frames
     with pytest.raises(ValueError, match=r"frame: expected 0 <= frame < 4, got 4"):
         viewer.set_frame(4)
 
 
+# --------------------------------------------------------------------------- quantities
+@pytest.mark.parametrize("name", sorted(QUANTITIES))
+def test_every_quantity_is_painted_on_its_elements_with_one_range(name):
+    frames, F = _rolling()
+    topo = Topology.from_faces(F)
+    viewer = view.Viewer([("roll", frames, F)], quantity=name, backend="openGL_mock")
+    item = viewer.items[0]
+    n_elements = {"edges": topo.n_edges, "faces": topo.n_faces, "vertices": topo.n_vertices}
+    assert item.quantity.values.shape == (len(frames), n_elements[item.quantity.defined_on])
+    lo, hi = viewer.vminmax
+    assert lo <= item.quantity.values.min() and item.quantity.values.max() <= hi  # holds every frame
+    for k in range(len(frames)):
+        viewer.set_frame(k)
+        assert np.array_equal(_painted(item, name), item.quantity.values[k].astype(np.float32))
+    assert viewer.vminmax == (lo, hi)  # fixed, not recomputed per frame
+
+
+def test_step_quantities_match_their_definitions():
+    frames, F = _rolling(n_frames=5, amount=0.4)
+    topo = Topology.from_faces(F)
+    n = topo.n_edges
+    z = to_nric(frames, topo)
+    strain = sequence_quantity("length-strain", frames, topo).values
+    change = sequence_quantity("dihedral-change", frames, topo).values
+    assert np.all(strain[0] == 0) and np.all(change[0] == 0)  # frame 0 has no previous step
+    for k in range(1, len(frames)):
+        assert np.allclose(strain[k], z[k, :n] / z[k - 1, :n] - 1, rtol=0, atol=1e-15)
+        assert np.allclose(change[k], z[k, n:] - z[k - 1, n:], rtol=0, atol=1e-15)
+    assert 0 < np.abs(strain).max() < 1e-2  # rolling is isometric but for chords across the roll ...
+    assert np.abs(change[1:, topo.interior_edges]).max() > 1e-2  # ... and bends
+
+
+def test_step_energies_on_the_surface_add_up_to_the_reports_step_energies():
+    from nric.geodesic import interpolate
+
+    V, F = shapes.grid(4, 3)
+    result = interpolate(shapes.roll(V, 0.05), shapes.twist(shapes.roll(V, 0.25), 0.6, axis=0), F, n_steps=3,
+                         bending_weight=0.01)
+    topo = Topology.from_faces(F)
+    settings = dict(bending_weight=0.01, mu=1.0, lam=1.0)
+    density = sequence_quantity("membrane", result.vertices, topo, **settings).values
+    bending = sequence_quantity("bending", result.vertices, topo, **settings).values
+    z = to_nric(result.vertices, topo)
+    P = result.vertices[:-1][:, topo.faces]  # reference faces of every step
+    area = 0.5 * np.linalg.norm(np.cross(P[..., 1, :] - P[..., 0, :], P[..., 2, :] - P[..., 0, :]), axis=-1)
+    assert np.all(density[0] == 0) and np.all(bending[0] == 0)
+    report = result.report()
+    # The report's energies are of the solver's NRIC, the painted ones of the written frames: equal to the
+    # reconstruction's accuracy.
+    assert np.allclose((density[1:] * area).sum(1), report["step_energies_membrane"], rtol=1e-6, atol=0)
+    assert np.allclose(bending[1:].sum(1), report["step_energies_bending"], rtol=1e-6, atol=0)
+    assert np.all(bending[:, topo.boundary_edges] == 0) and z.shape[0] == 4
+
+
+def test_blend_violation_is_the_nric_blends_integrability_per_vertex():
+    from nric.integrability import Integrability
+
+    frames, F = _rolling(n_frames=5, amount=0.6)
+    frames[-1] = shapes.twist(frames[-1], 0.8, axis=0)
+    topo = Topology.from_faces(F)
+    values = sequence_quantity("blend-violation", frames, topo).values
+    assert values.shape == (5, topo.n_vertices)
+    boundary = np.asarray(topo.is_boundary_vertex)
+    assert np.all(values[:, boundary] == 0)
+    assert values[[0, -1]].max() < 1e-12  # the ends are meshes
+    z = to_nric(frames, topo)
+    blend = 0.5 * (z[0] + z[-1])
+    import torch
+
+    G = Integrability(topo).values(torch.from_numpy(blend)).numpy().reshape(-1, 3)
+    assert np.allclose(values[2, topo.interior_vertices], np.abs(G).max(1), rtol=0, atol=1e-15)
+    assert values[2].max() > 1e-4  # a non-trivial blend is not a mesh
+
+
+def test_common_range_is_symmetric_or_starts_at_zero():
+    frames, F = _rolling()
+    topo = Topology.from_faces(F)
+    q = sequence_quantity("dihedrals", frames, topo)
+    lo, hi = common_range([q])
+    assert lo == -hi and hi == pytest.approx(np.abs(q.values).max())
+    e = sequence_quantity("bending", frames, topo)
+    assert common_range([e])[0] == 0.0
+    still = sequence_quantity("bending", frames[:1], topo)  # one frame: zero everywhere
+    lo, hi = common_range([still])
+    assert lo == 0.0 and hi > lo
+
+
+# --------------------------------------------------------------------------- compare
+def test_compare_shares_the_slider_by_time_and_the_colour_range(tmp_path):
+    frames, F = _rolling(n_frames=5, amount=0.3)
+    other = frames[::2] * 1.0  # 3 frames over the same time span
+    other[:, :, 2] *= 3.0  # bent more: larger dihedrals
+    viewer = view.Viewer([("a", frames, F), ("a", other, F)], quantity="dihedrals", backend="openGL_mock")
+    first, second = viewer.items
+    assert (first.name, second.name) == ("a", "a [2]")  # polyscope names must be unique
+    assert viewer.n_frames == 5 and [viewer.local_frame(second, k) for k in range(5)] == [0, 0, 1, 2, 2]
+    bound = max(np.abs(first.quantity.values).max(), np.abs(second.quantity.values).max())
+    assert viewer.vminmax == pytest.approx((-bound, bound))  # one range for both sequences
+    viewer.set_frame(3)
+    assert np.array_equal(_painted(second, "dihedrals"), second.quantity.values[2].astype(np.float32))
+    assert np.array_equal(_painted(first, "dihedrals"), first.quantity.values[3].astype(np.float32))
+    # side by side: the second sequence is shifted clear of the first over all of its frames
+    assert (second.frames + second.offset)[..., 0].min() > (first.frames + first.offset)[..., 0].max()
+
+
+def test_compare_command_and_filmstrip_of_two_sequences(tmp_path, capsys):
+    frames, F = _rolling(n_frames=5)
+    a = _save_frames(tmp_path / "geo", frames, F)
+    b = _save_frames(tmp_path / "lin", frames[::-1], F)
+    out = tmp_path / "strip.png"
+    code = view.main(["--frames", str(a), "--compare", str(b), "--quantity", "bending", "--filmstrip", str(out),
+                      "--frames-shown", "3", "--size", "64x48", *MOCK])
+    assert code == 0, capsys.readouterr().err
+    data = out.read_bytes()
+    assert data[:8] == PNG_MAGIC
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    assert width >= 3 * 64 + 2 * 4 and height == 2 * 48 + 4  # 3 frames, 2 rows (mock renders no colour bar)
+    assert "frames 0, 2, 4" in capsys.readouterr().err
+
+
+def test_filmstrip_frames_are_evenly_spaced():
+    assert view._shown_frames(9, None) == [0, 2, 4, 6, 8]
+    assert view._shown_frames(3, None) == [0, 1, 2]
+    assert view._shown_frames(9, 4) == [0, 3, 5, 8]
+    assert view._shown_frames(9, 1) == [0]
+    with pytest.raises(UserError, match=r"--frames-shown: expected 1 to 9 \(the sequence has 9 frames\), got 10"):
+        view._shown_frames(9, 10)
+
+
+# --------------------------------------------------------------------------- pictures and the command
 def test_screenshot_of_several_meshes(tmp_path):
     out = tmp_path / "shots" / "pair.png"
-    meshes = [str(REPO / "data" / "plate" / "plate_rolledA.ply"), str(REPO / "data" / "bar" / "bar_twisted.ply")]
-    code = view.main([*meshes, "--screenshot", str(out), "--backend", "openGL_mock"])
+    meshes = [str(PLATE_A), str(REPO / "data" / "bar" / "bar_twisted.ply")]
+    code = view.main([*meshes, "--screenshot", str(out), *MOCK])
     assert code == 0 and out.read_bytes()[:8] == PNG_MAGIC
+    assert [p.name for p in out.parent.iterdir()] == ["pair.png"]  # written atomically: no temporary left
 
 
-def test_screenshot_of_a_frame_folder(tmp_path):
+def test_screenshot_of_a_frame_folder_reads_the_energy_from_the_report(tmp_path, capsys):
     V, F = shapes.cylinder(8, 3)
-    for k, angle in enumerate((0.0, 0.5, 1.0)):
-        save_mesh(tmp_path / f"frame_{k:03d}.ply", shapes.bend(V, angle), F)
+    folder = _save_frames(tmp_path / "run", np.stack([shapes.bend(V, a) for a in (0.0, 0.5, 1.0)]), F)
+    (folder / "report.json").write_text('{"method": "geodesic", "settings": {"bending_weight": 0.25, "mu": 2,'
+                                        ' "lambda": 0.5}}')
+    args = view.build_parser().parse_args(["--frames", str(folder)])
+    assert view._energy(args, [folder]) == {"bending_weight": 0.25, "mu": 2.0, "lam": 0.5}
+    args = view.build_parser().parse_args(["--frames", str(folder), "--mu", "3"])
+    assert view._energy(args, [folder]) == {"bending_weight": 0.25, "mu": 3.0, "lam": 0.5}
+    assert view._sequence_name(folder) == "run (geodesic)"
     out = tmp_path / "frame2.png"
-    code = view.main(["--frames", str(tmp_path), "--frame", "2", "--screenshot", str(out), "--backend", "openGL_mock"])
-    assert code == 0 and out.read_bytes()[:8] == PNG_MAGIC
+    code = view.main(["--frames", str(folder), "--frame", "2", "--quantity", "membrane", "--screenshot", str(out),
+                      "--size", "320x200", *MOCK])
+    assert code == 0, capsys.readouterr().err
+    data = out.read_bytes()
+    assert data[:8] == PNG_MAGIC and int.from_bytes(data[20:24], "big") == 200  # the size asked for (+ colour bar)
+
+
+def _one_line_error(code, err, *fragments):
+    assert code == 2 and "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("nric-view: error: "), err
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
 
 
 def test_view_command_errors(tmp_path, capsys):
-    assert view.main(["--frames", str(tmp_path), "--backend", "openGL_mock"]) == 2
-    assert "no frame_NNN.ply files" in capsys.readouterr().err
-    assert view.main(["--backend", "openGL_mock"]) == 2
-    assert "give either MESH files or --frames DIR" in capsys.readouterr().err
-    mesh = str(REPO / "data" / "plate" / "plate_rolledA.ply")
-    assert view.main([mesh, "--frame", "5", "--backend", "openGL_mock", "--screenshot", str(tmp_path / "x.png")]) == 2
-    assert "--frame must lie in [0, 1), got 5" in capsys.readouterr().err
+    frames, F = _rolling(n_frames=3)
+    folder = _save_frames(tmp_path / "run", frames, F)
+    mesh = str(PLATE_A)
+    shot = str(tmp_path / "x.png")
+    (tmp_path / "empty").mkdir()
+    cases = [
+        (["--frames", str(tmp_path / "missing"), *MOCK], ["frames folder not found"]),
+        (["--frames", str(tmp_path / "empty"), *MOCK], ["no frame_NNN.ply files"]),
+        ([*MOCK], ["give either MESH files or --frames DIR"]),
+        ([mesh, "--frame", "5", "--screenshot", shot, *MOCK], ["--frame must lie in [0, 1), got 5"]),
+        ([mesh, "--compare", str(folder), *MOCK], ["--compare DIR2 needs a sequence"]),
+        (["--frames", str(folder), "--frames-shown", "2", *MOCK], ["--frames-shown needs --filmstrip FILE"]),
+        (["--frames", str(folder), "--size", "10x10", "--screenshot", shot, *MOCK], ["--size: expected WIDTHxHEIGHT",
+                                                                                      "got '10x10'"]),
+        (["--frames", str(folder), "--size", "640x480", *MOCK], ["--size needs --screenshot FILE or --filmstrip"]),
+        (["--frames", str(folder), "--screenshot", str(tmp_path / "x.jpg"), *MOCK], ["--screenshot: expected a .png",
+                                                                                     "x.jpg"]),
+        (["--frames", str(folder), "--screenshot", shot, "--filmstrip", shot, *MOCK], ["not allowed with argument"]),
+        (["--frames", str(folder), "--filmstrip", shot, "--frames-shown", "7", *MOCK], ["--frames-shown: expected 1 to 3",
+                                                                                        "got 7"]),
+        (["--frames", str(folder), "--quantity", "energy", *MOCK], ["--quantity", "invalid choice: 'energy'"]),
+        (["--frames", str(folder), "--mu", "-1", "--screenshot", shot, *MOCK], ["--mu: expected a finite non-negative",
+                                                                                "got -1.0"]),
+    ]
+    for argv, fragments in cases:
+        _one_line_error(view.main(argv), capsys.readouterr().err, *fragments)
+    target = folder / "frame_000.png"
+    target.symlink_to(folder / "frame_000.ply")  # a .png name that is an input file
+    _one_line_error(view.main(["--frames", str(folder), "--screenshot", str(target), *MOCK]),
+                    capsys.readouterr().err, "refusing to overwrite", "frame_000.ply")
+    assert (folder / "frame_000.ply").read_bytes()[:3] == b"ply"
 
 
 def test_missing_polyscope_names_the_extra(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "polyscope", None)
     with pytest.raises(ImportError, match=r"pip install nric\[viz\]"):
         view.import_polyscope()
-    assert view.main([str(REPO / "data" / "plate" / "plate_rolledA.ply")]) == 2
+    assert view.main([str(PLATE_A)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "pip install nric[viz]" in err
+
+
+# --------------------------------------------------------------------------- backends
+class _FakePolyscope(types.SimpleNamespace):
+    """Stands in for polyscope where no backend starts: records what was tried."""
+
+    def __init__(self, fails=("openGL3_egl", "openGL3_glfw")):
+        super().__init__(tried=[], fails=set(fails), verbosity=None, prefs=None)
+
+    def is_initialized(self):
+        return False
+
+    def set_verbosity(self, v):
+        self.verbosity = v
+
+    def set_use_prefs_file(self, b):
+        self.prefs = b
+
+    def init(self, backend):
+        self.tried.append(backend)
+        if backend in self.fails:
+            raise RuntimeError(f"[polyscope]  [EXCEPTION] {backend} could not be initialized")
+
+
+def test_pictures_try_egl_first_then_a_window_then_say_what_is_missing(monkeypatch):
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    fake = _FakePolyscope(fails=())
+    assert start_polyscope(fake, "auto", window=False) == "openGL3_egl"
+    assert fake.tried == ["openGL3_egl"] and fake.verbosity == 0 and fake.prefs is False
+    fake = _FakePolyscope()
+    with pytest.raises(UserError) as info:
+        start_polyscope(fake, "auto", window=False)
+    assert fake.tried == ["openGL3_egl"]  # no display: no window backend to try
+    message = str(info.value)
+    assert "could not start a renderer (openGL3_egl: openGL3_egl could not be initialized)" in message
+    assert "apt-get install libegl1" in message and "[polyscope]" not in message and "\n" not in message
+    monkeypatch.setenv("DISPLAY", ":0")
+    fake = _FakePolyscope(fails=("openGL3_egl",))
+    assert start_polyscope(fake, "auto", window=False) == "openGL3_glfw"
+    assert fake.tried == ["openGL3_egl", "openGL3_glfw"]
+
+
+def test_a_window_needs_a_display_and_egl_has_none(monkeypatch, capsys):
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    with pytest.raises(UserError, match=r"no display to open a window on .* --screenshot FILE or --filmstrip FILE"):
+        start_polyscope(_FakePolyscope(), "auto", window=True)
+    with pytest.raises(UserError, match=r"--backend openGL3_egl renders without a window"):
+        start_polyscope(_FakePolyscope(), "openGL3_egl", window=True)
+    fake = _FakePolyscope()
+    with pytest.raises(UserError, match=r"could not start a renderer \(openGL3_glfw: "):
+        start_polyscope(fake, "openGL3_glfw", window=False)  # an explicit backend is tried alone
+    assert fake.tried == ["openGL3_glfw"]
+    # Through the command: one line, exit code 2, no traceback.
+    fake = _FakePolyscope()
+    fake.imgui = None
+    monkeypatch.setattr(view, "import_polyscope", lambda: fake)
+    code = view.main([str(PLATE_A), "--screenshot", "x.png"])
+    _one_line_error(code, capsys.readouterr().err, "could not start a renderer", "openGL3_egl")

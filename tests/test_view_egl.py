@@ -1,0 +1,122 @@
+"""Real renders through polyscope's headless EGL backend, as a user without a screen runs them.
+
+Each test runs the command in a fresh interpreter with ``DISPLAY`` and ``WAYLAND_DISPLAY`` removed and no
+``--backend`` flag (the test process itself has polyscope started with the mock backend). Skipped, with the
+reason, where EGL cannot start.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import REPO
+
+from nric import shapes
+from nric.io import save_mesh
+
+pytest.importorskip("polyscope", reason="the viewer tests need polyscope (pip install nric[viz])")
+Image = pytest.importorskip("PIL.Image", reason="reading the pictures needs Pillow (installed with matplotlib)")
+
+BACKGROUND = np.array([255, 255, 255])
+_PROBE = ("import polyscope as ps; ps.set_verbosity(0); ps.set_use_prefs_file(False); ps.init('openGL3_egl'); "
+          "print('EGL OK')")
+
+
+def _headless_env():
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
+    env["NRIC_NUM_THREADS"] = "1"
+    return env
+
+
+@pytest.fixture(scope="module")
+def egl(tmp_path_factory):
+    """Skip unless polyscope's EGL backend starts here."""
+    proc = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=120,
+                          env=_headless_env(), cwd=tmp_path_factory.mktemp("probe"))
+    if proc.returncode != 0 or "EGL OK" not in proc.stdout:
+        reason = " ".join((proc.stderr or proc.stdout).split())[-300:]
+        pytest.skip(f"polyscope's EGL backend does not start here: {reason}")
+
+
+def _nric(cwd, *argv):
+    """``python -m nric_cli ARGV`` without a display; returns the finished process."""
+    code = ("import sys; from conftest import import_cli; import_cli(); from nric_cli.main import main; "
+            "sys.exit(main(sys.argv[1:]))")
+    env = _headless_env()
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO / "tests"), env["PYTHONPATH"]])
+    return subprocess.run([sys.executable, "-c", code, *map(str, argv)], capture_output=True, text=True,
+                          timeout=300, env=env, cwd=cwd)
+
+
+def _rgb(path):
+    with Image.open(path) as image:
+        return np.asarray(image.convert("RGB"))
+
+
+def _distinct_colours(pixels) -> int:
+    return len(np.unique(pixels.reshape(-1, 3), axis=0))
+
+
+def _shape_pixels(image):
+    return image[np.any(image != BACKGROUND, axis=-1)].astype(float)
+
+
+def _saturation(image) -> float:
+    """Mean (max - min) channel spread over the non-background pixels: 0 for greys."""
+    pixels = _shape_pixels(image)
+    return float((pixels.max(1) - pixels.min(1)).mean())
+
+
+def _rolled_frames(folder, amounts):
+    V, F = shapes.grid(8, 6)
+    folder.mkdir()
+    for k, a in enumerate(amounts):
+        save_mesh(folder / f"frame_{k:03d}.ply", shapes.roll(V, a), F)
+    return folder
+
+
+def test_screenshot_without_flags_renders_the_frame(egl, tmp_path):
+    folder = _rolled_frames(tmp_path / "run", [0.0, 0.15, 0.3, 0.45])
+    proc = _nric(tmp_path, "view", "--frames", folder, "--frame", "2", "--screenshot", "mid.png")
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr and "[polyscope]" not in proc.stdout + proc.stderr
+    image = _rgb(tmp_path / "mid.png")
+    assert image.shape[0] == 720 and image.shape[1] >= 1280  # the picture, plus the colour bar on the right
+    assert _distinct_colours(image) > 200  # shading and colours, not a blank or flat image
+    rows, cols = np.nonzero(np.any(image[:, :1280] != BACKGROUND, axis=-1)[40:])  # below the label
+    span = max((rows.max() - rows.min()) / 680, (cols.max() - cols.min()) / 1280)
+    assert span > 0.5, f"the shape spans only {span:.0%} of the picture: the camera does not frame it"
+    assert not (tmp_path / ".polyscope.ini").exists() and not (tmp_path / "imgui.ini").exists()
+
+
+def test_filmstrip_colours_change_between_frames_and_rows(egl, tmp_path):
+    # Bending energy of each step: a tiny first step and a large second one (and the reverse in the second row).
+    geo = _rolled_frames(tmp_path / "geo", [0.0, 0.02, 0.3])
+    back = _rolled_frames(tmp_path / "back", [0.3, 0.02, 0.0])
+    width, height, gap = 240, 180, 4
+    proc = _nric(tmp_path, "view", "--frames", geo, "--compare", back, "--quantity", "bending",
+                 "--filmstrip", tmp_path / "strip.png", "--frames-shown", "3", "--size", f"{width}x{height}")
+    assert proc.returncode == 0, proc.stderr
+    strip = _rgb(tmp_path / "strip.png")
+    assert strip.shape[0] == 2 * height + gap and strip.shape[1] > 3 * width + 2 * gap  # + the colour bar
+    tiles = [[strip[r * (height + gap):r * (height + gap) + height, c * (width + gap):c * (width + gap) + width]
+              for c in range(3)] for r in range(2)]
+    for row in tiles:
+        for t in row:
+            assert _distinct_colours(t) > 50 and np.any(t != BACKGROUND, axis=-1).mean() > 0.05
+    # viridis runs from dark purple (68, 1, 84) through green to yellow (253, 231, 37): the share of the upper
+    # half's colours (green well above blue; the grey label text has green = blue)
+    def upper_half_share(t):
+        pixels = _shape_pixels(t)
+        return float(((pixels[:, 1] > 120) & (pixels[:, 1] - pixels[:, 2] > 60)).mean())
+
+    bright = [[upper_half_share(t) for t in row] for row in tiles]
+    assert bright[0][1] < 0.005 and bright[0][2] > 0.02, bright  # the colours change along the strip ...
+    assert bright[1][1] > 0.02 and bright[1][2] < 0.005, bright  # ... and the second row shows the other run
+    colour_bar = strip[:, 3 * width + 2 * gap:]
+    assert _distinct_colours(colour_bar) > 50  # the colour bar with its ticks is drawn
