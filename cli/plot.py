@@ -45,7 +45,9 @@ def import_matplotlib():
 def add_parsers(subparsers) -> None:
     parser = add_command(subparsers, "plot", handle_plot,
                          help="plot step energies and solver convergence of interpolation reports (matplotlib)",
-                         description=__doc__.split("\n\n")[0].split(": ", 1)[1])
+                         description="Plot the step energies along the path (total, membrane, bending) and the "
+                                     "solver's convergence (path energy, max |G| and optimality per iteration) "
+                                     "of one report.json of 'nric interpolate', or of two side by side.")
     parser.add_argument("reports", metavar="REPORT", type=Path, nargs="+",
                         help="report.json of 'nric interpolate' (one, or two side by side)")
     parser.add_argument("-o", "--out", dest="out", type=Path, required=True,

@@ -23,6 +23,7 @@ before any edge quantity is added, so each value lands on its own edge.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import re
 from dataclasses import dataclass, field
@@ -173,6 +174,7 @@ class Viewer:
         self.ps.clear_user_callback()
         self.ps.set_ground_plane_mode("tile_reflection" if ground else "none")
         self.quantity = quantity
+        self.window = window
         self.items = []
         self._label = None
         offset = 0.0
@@ -230,7 +232,9 @@ class Viewer:
                 self._paint(item, j)
 
     def _paint(self, item: ShownSequence, j: int, colorbar: bool = False) -> None:
+        """Paint frame ``j`` of ``item``'s quantity; a window shows the colour bar of the first sequence."""
         q = item.quantity
+        colorbar = colorbar or (self.window and item is self.items[0])
         style = dict(datatype="symmetric", cmap="coolwarm") if q.symmetric else dict(datatype="standard",
                                                                                       cmap="viridis")
         item.structure.add_scalar_quantity(q.name, q.values[j], defined_on=q.defined_on, enabled=True,
@@ -279,6 +283,8 @@ class Viewer:
         finally:
             self.ps.set_build_gui(True)
             self._label = None
+        if self.backend == "openGL_mock":  # renders nothing: its buffer holds no picture
+            image = None
         return _rgb(image, width, height)
 
     def _draw_label(self) -> None:
@@ -366,13 +372,12 @@ def _unique(name: str, taken: set) -> str:
 
 
 def _rgb(image, width: int, height: int):
-    """``(height, width, 3)`` uint8 of a polyscope buffer (the mock backend returns an empty one: white)."""
+    """``(h, w, 3)`` uint8 of a polyscope buffer; a white ``(height, width, 3)`` for None."""
     import numpy as np
 
-    image = np.asarray(image)
-    if image.ndim != 3 or image.shape[:2] != (height, width):
+    if image is None:
         return np.full((height, width, 3), 255, np.uint8)
-    return np.ascontiguousarray(image[..., :3])
+    return np.ascontiguousarray(np.asarray(image)[..., :3])  # (a high-DPI window may render more pixels)
 
 
 def _diagonal(V) -> float:
@@ -426,9 +431,23 @@ def _add_arguments(parser) -> None:
                              "openGL_mock renders nothing: for tests)")
 
 
+DESCRIPTION = """\
+Show meshes or interpolation frames in polyscope, or render pictures of them without a window.
+
+  nric view A.ply B.ply                                  the meshes side by side
+  nric view --frames DIR                                 DIR/frame_000.ply ... with a frame slider
+  nric view --frames DIR --compare DIR2                  a second run beside the first, one time slider
+  nric view --frames DIR --frame 4 --screenshot OUT.png  one picture (needs no screen)
+  nric view --frames DIR --filmstrip OUT.png             a row of frames (needs no screen)
+
+--quantity paints NRIC values (dihedrals, lengths), step energies (membrane density per face, bending per
+edge), step changes (length-strain, dihedral-change) or the NRIC blend's integrability violation per vertex
+(blend-violation), with one colour range for every frame and both runs."""
+
+
 def add_parsers(subparsers) -> None:
     parser = add_command(subparsers, "view", handle_view, help="show meshes or interpolation frames (polyscope)",
-                         description=__doc__.split("\n\n")[1])
+                         description=DESCRIPTION)
     _add_arguments(parser)
 
 
@@ -563,7 +582,8 @@ def handle_view(args) -> int:
 
 
 def build_parser() -> ArgumentParser:
-    parser = ArgumentParser(prog="nric-view", description=__doc__.split("\n\n")[0], parents=[LOGGING_FLAGS])
+    parser = ArgumentParser(prog="nric-view", description=DESCRIPTION, parents=[LOGGING_FLAGS],
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_arguments(parser)
     parser.set_defaults(handler=handle_view)
     return parser

@@ -227,7 +227,7 @@ def test_compare_command_and_filmstrip_of_two_sequences(tmp_path, capsys):
     data = out.read_bytes()
     assert data[:8] == PNG_MAGIC
     width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-    assert width >= 3 * 64 + 2 * 4 and height == 2 * 48 + 4  # 3 frames, 2 rows (mock renders no colour bar)
+    assert (width, height) == (3 * 64 + 2 * 4, 2 * 48 + 4)  # 3 frames, 2 rows (the mock draws no colour bar)
     assert "frames 0, 2, 4" in capsys.readouterr().err
 
 
@@ -264,7 +264,8 @@ def test_screenshot_of_a_frame_folder_reads_the_energy_from_the_report(tmp_path,
                       "--size", "320x200", *MOCK])
     assert code == 0, capsys.readouterr().err
     data = out.read_bytes()
-    assert data[:8] == PNG_MAGIC and int.from_bytes(data[20:24], "big") == 200  # the size asked for (+ colour bar)
+    assert data[:8] == PNG_MAGIC
+    assert (int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")) == (320, 200)  # --size
 
 
 def _one_line_error(code, err, *fragments):
