@@ -8,7 +8,7 @@ import types
 
 import numpy as np
 import pytest
-from conftest import REPO, procedural_meshes, import_cli
+from conftest import REPO, import_cli, procedural_meshes
 
 from nric import shapes
 from nric.coords import to_nric
@@ -295,8 +295,8 @@ def test_view_command_errors(tmp_path, capsys):
         (["--frames", str(folder), "--screenshot", str(tmp_path / "x.jpg"), *MOCK], ["--screenshot: expected a .png",
                                                                                      "x.jpg"]),
         (["--frames", str(folder), "--screenshot", shot, "--filmstrip", shot, *MOCK], ["not allowed with argument"]),
-        (["--frames", str(folder), "--filmstrip", shot, "--frames-shown", "7", *MOCK], ["--frames-shown: expected 1 to 3",
-                                                                                        "got 7"]),
+        (["--frames", str(folder), "--filmstrip", shot, "--frames-shown", "7", *MOCK],
+         ["--frames-shown: expected 1 to 3", "got 7"]),
         (["--frames", str(folder), "--quantity", "energy", *MOCK], ["--quantity", "invalid choice: 'energy'"]),
         (["--frames", str(folder), "--mu", "-1", "--screenshot", shot, *MOCK], ["--mu: expected a finite non-negative",
                                                                                 "got -1.0"]),
