@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import re
 from pathlib import Path
 
@@ -132,8 +133,6 @@ def _check_arguments(args) -> None:
     for flag, path in (("--screenshot", args.screenshot), ("--filmstrip", args.filmstrip)):
         if path is not None and path.suffix.lower() != ".png":
             raise UserError(f"{flag}: expected a .png file name, got {str(path)!r}")
-    import math
-
     for flag, value in (("--bending-weight", args.bending_weight), ("--mu", args.mu), ("--lambda", args.lam)):
         if value is not None and not (math.isfinite(value) and value >= 0):
             raise UserError(f"{flag}: expected a finite non-negative number, got {value}")
