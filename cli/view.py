@@ -1,66 +1,39 @@
-"""``nric-view`` (and ``nric view``): look at meshes, their NRIC and interpolation frames in polyscope.
+"""``nric-view`` (and ``nric view``): look at meshes and interpolations in polyscope, or render pictures of them.
 
-``nric-view A.ply B.ply``          the meshes side by side, dihedral angles painted on the edges;
-``nric-view --frames out/plate``   ``frame_000.ply, frame_001.ply, ...`` as one animated mesh with a frame
-                                   slider and a play button;
-``--edges lengths|none``           another per-edge quantity, or none;
-``--screenshot FILE``              render one image (of ``--frame K``) and exit.
+``nric-view A.ply B.ply``                   the meshes side by side, dihedral angles painted on the edges;
+``nric-view --frames out/plate``            ``frame_000.ply, frame_001.ply, ...`` as one animated mesh with a
+                                            frame slider and a play button;
+``--compare out/plate_linear``              a second sequence beside the first on the same time slider;
+``--quantity Q``                            what is painted (see :mod:`nric_cli.quantities`: NRIC values,
+                                            step energies, step changes, the NRIC blend's violation), with one
+                                            colour range for all frames and both sequences;
+``--screenshot FILE.png``                   render ``--frame K`` to a picture and exit;
+``--filmstrip FILE.png [--frames-shown N]`` a row of N frames (a second row for ``--compare``) and exit.
 
-polyscope is imported on first use; without it the viewer raises an ImportError naming the ``viz`` extra.
-
-Per-edge data and polyscope's edge order: polyscope numbers edges in order of first appearance while walking
-every face's half-edges ``F[f, m] -> F[f, m + 1]``; nric numbers them in the canonical sorted order of
-:mod:`nric.topology`. :func:`edge_permutation` maps the one onto the other and is registered with every mesh
-before any edge quantity is added, so each value lands on its own edge.
+Pictures need no screen: polyscope's headless EGL backend is tried first (:mod:`nric_cli.render`), and the
+backend is started before any mesh is loaded, so a missing renderer is reported at once, in one line. The
+scene itself is :class:`nric_cli.viewer.Viewer`. Outputs are written atomically and never over an input.
 """
 
 from __future__ import annotations
 
+import argparse
 import logging
+import math
 import re
 from pathlib import Path
 
 from .main import LOGGING_FLAGS, ArgumentParser, UserError, add_command, configure_torch_threads, run
+from .render import BACKENDS
+from .viewer import QUANTITY_CHOICES, SCREENSHOT_SIZE, TILE_SIZE, Viewer, edge_permutation, import_polyscope
 
-__all__ = ["EDGE_QUANTITIES", "Viewer", "edge_permutation", "frame_paths", "import_polyscope", "main"]
+__all__ = ["QUANTITY_CHOICES", "Viewer", "edge_permutation", "frame_paths", "import_polyscope", "main"]
 
 log = logging.getLogger("nric.cli")
 
-EXTRA_HINT = "pip install nric[viz]"
-EDGE_QUANTITIES = ("dihedrals", "lengths", "none")
-BACKENDS = ("auto", "openGL3_glfw", "openGL3_egl", "openGL_mock")
+DEFAULT_FRAMES_SHOWN = 5
 _FRAME_NAME = re.compile(r"frame_(\d+)\.ply$")
-
-
-def import_polyscope():
-    """``polyscope``, or an ImportError that says how to install it."""
-    try:
-        import polyscope
-        import polyscope.imgui  # noqa: F401
-    except ImportError as exc:
-        raise ImportError(f"the viewer needs polyscope, which is not installed ({exc}); {EXTRA_HINT}") from exc
-    return polyscope
-
-
-def edge_permutation(topo):
-    """Our edge slot of every polyscope edge, in polyscope's edge order.
-
-    Parameters
-    ----------
-    topo : Topology
-
-    Returns
-    -------
-    perm : (n_edges,) int64 array
-        ``perm[k]`` is the nric edge index of polyscope's edge ``k`` (polyscope reads edge data as
-        ``data[perm[k]]``), the argument of ``SurfaceMesh.set_edge_permutation``.
-    """
-    import numpy as np
-
-    # Half-edge F[f, m] -> F[f, m+1] is local edge m + 2 (the one opposite the third corner).
-    half_edges = np.asarray(topo.face_edges)[:, [2, 0, 1]].ravel()
-    _, first = np.unique(half_edges, return_index=True)
-    return half_edges[np.sort(first)].astype(np.int64)
+_SIZE = re.compile(r"(\d+)x(\d+)")
 
 
 def frame_paths(folder) -> list:
@@ -82,172 +55,201 @@ def frame_paths(folder) -> list:
     return [p for _, p in sorted(numbered)]
 
 
-class Viewer:
-    """Meshes registered with polyscope, each with one or more frames of positions over the same faces.
-
-    Parameters
-    ----------
-    meshes : sequence of (name, V, F)
-        ``V`` is ``(n_vertices, 3)`` for a still mesh or ``(n_frames, n_vertices, 3)`` for an animation;
-        ``F`` is ``(n_faces, 3)``. Meshes must be valid (see :func:`nric.io.validate_mesh`).
-    edge_quantity : {'dihedrals', 'lengths', 'none'}
-        Per-edge NRIC values painted on the edges.
-    side_by_side : bool
-        Shift meshes along x so they do not overlap (default); else draw them in place.
-    backend : str
-        polyscope backend; ``'openGL_mock'`` renders nothing and needs no screen (tests).
-    """
-
-    def __init__(self, meshes, *, edge_quantity: str = "dihedrals", side_by_side: bool = True,
-                 backend: str = "auto"):
-        import numpy as np
-
-        from nric.coords import to_nric
-        from nric.topology import Topology
-
-        if edge_quantity not in EDGE_QUANTITIES:
-            raise ValueError(f"edge_quantity: expected one of {EDGE_QUANTITIES}, got {edge_quantity!r}")
-        if not meshes:
-            raise ValueError("meshes: expected at least one mesh, got none")
-        self.ps = import_polyscope()
-        self.psim = self.ps.imgui
-        if not self.ps.is_initialized():
-            if backend == "openGL_mock":  # tests and scripts: leave no .polyscope.ini / imgui.ini behind
-                self.ps.set_use_prefs_file(False)
-            self.ps.init(backend)
-        self.ps.remove_all_structures()
-        self.ps.clear_user_callback()
-        self.edge_quantity = edge_quantity
-        self.items = []
-        offset = 0.0
-        gap = 0.1 * max(_diagonal(np.asarray(V)) for _, V, _ in meshes)
-        for name, V, F in meshes:  # loop over meshes, not over mesh elements
-            frames = np.asarray(V, dtype=np.float64)
-            frames = frames[None] if frames.ndim == 2 else frames
-            topo = Topology.from_faces(F, frames.shape[1], name=name)
-            structure = self.ps.register_surface_mesh(name, frames[0], np.asarray(topo.faces))
-            structure.set_edge_permutation(edge_permutation(topo))
-            if side_by_side and len(meshes) > 1:
-                lo, hi = frames.reshape(-1, 3).min(0), frames.reshape(-1, 3).max(0)
-                structure.translate(np.array([offset - lo[0], 0.0, 0.0]))
-                offset += hi[0] - lo[0] + gap
-            values = None
-            if edge_quantity != "none":
-                z = to_nric(frames, topo)
-                values = z[:, : topo.n_edges] if edge_quantity == "lengths" else z[:, topo.n_edges :]
-            self.items.append({"name": name, "frames": frames, "topo": topo, "structure": structure,
-                               "values": values})
-        self.n_frames = max(len(item["frames"]) for item in self.items)
-        self.frame = 0
-        self.playing = False
-        self.set_frame(0)
-        if self.n_frames > 1:
-            self.ps.set_user_callback(self._callback)
-
-    def set_frame(self, k: int) -> None:
-        """Show frame ``k`` (meshes with fewer frames show their last one)."""
-        if not 0 <= k < self.n_frames:
-            raise ValueError(f"frame: expected 0 <= frame < {self.n_frames}, got {k}")
-        self.frame = int(k)
-        for item in self.items:
-            j = min(self.frame, len(item["frames"]) - 1)
-            if len(item["frames"]) > 1:
-                item["structure"].update_vertex_positions(item["frames"][j])
-            if item["values"] is not None:
-                self._paint_edges(item, j)
-
-    def _paint_edges(self, item, j: int) -> None:
-        import numpy as np
-
-        values = item["values"]
-        if self.edge_quantity == "dihedrals":
-            bound = float(np.abs(values).max()) or 1.0  # one colour scale for all frames
-            style = dict(datatype="symmetric", cmap="coolwarm", vminmax=(-bound, bound))
-        else:
-            style = dict(datatype="standard", cmap="viridis", vminmax=(float(values.min()), float(values.max())))
-        item["structure"].add_scalar_quantity(self.edge_quantity, values[j], defined_on="edges", enabled=True,
-                                              **style)
-
-    def _callback(self) -> None:
-        changed, k = self.psim.SliderInt("frame", self.frame, 0, self.n_frames - 1)
-        if changed:
-            self.set_frame(k)
-        _, self.playing = self.psim.Checkbox("play", self.playing)
-        if self.playing:
-            self.set_frame((self.frame + 1) % self.n_frames)
-
-    def screenshot(self, path) -> Path:
-        """Render the current frame to an image file (format from the suffix, e.g. ``.png``)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.ps.screenshot(str(path), transparent_bg=False)
-        return path
-
-    def show(self, n_frames: int | None = None) -> None:
-        """Open the window until it is closed (or for ``n_frames`` rendered frames)."""
-        self.ps.show(n_frames)
-
-
-def _diagonal(V) -> float:
-    import numpy as np
-
-    P = V.reshape(-1, 3)
-    return float(np.linalg.norm(P.max(0) - P.min(0)))
-
-
 # --------------------------------------------------------------------------- command line
+def _size(text: str):
+    match = _SIZE.fullmatch(text.strip())
+    if not match or not all(16 <= int(v) <= 8192 for v in match.groups()):
+        raise UserError(f"--size: expected WIDTHxHEIGHT in pixels (16 to 8192 each), e.g. 1280x720, got {text!r}")
+    return int(match.group(1)), int(match.group(2))
+
+
 def _add_arguments(parser) -> None:
     parser.add_argument("meshes", metavar="MESH", type=Path, nargs="*", help="mesh files to show")
     parser.add_argument("--frames", metavar="DIR", type=Path,
                         help="show DIR/frame_000.ply, frame_001.ply, ... as one animated mesh")
     parser.add_argument("--animate", action="store_true",
                         help="show the MESH files as the frames of one animation (same connectivity)")
-    parser.add_argument("--edges", choices=EDGE_QUANTITIES, default="dihedrals",
-                        help="per-edge quantity painted on the edges (default: %(default)s)")
-    parser.add_argument("--frame", metavar="K", type=int, default=0, help="frame shown first (default 0)")
+    parser.add_argument("--compare", metavar="DIR2", type=Path,
+                        help="a second frames folder beside the first, on the same time slider")
+    parser.add_argument("--quantity", "--edges", dest="quantity", choices=QUANTITY_CHOICES, default="dihedrals",
+                        metavar="Q", help="painted on the surface, one colour range for all frames: "
+                        + ", ".join(QUANTITY_CHOICES) + " (default: %(default)s)")
+    parser.add_argument("--frame", metavar="K", type=int, default=0,
+                        help="frame shown first, or by --screenshot (default 0)")
     parser.add_argument("--overlay", action="store_true", help="draw meshes in place instead of side by side")
-    parser.add_argument("--screenshot", metavar="FILE", type=Path, help="render one image to FILE and exit")
+    pictures = parser.add_mutually_exclusive_group()
+    pictures.add_argument("--screenshot", metavar="FILE", type=Path,
+                          help="render frame K to FILE (.png) and exit; needs no screen")
+    pictures.add_argument("--filmstrip", metavar="FILE", type=Path,
+                          help="render a row of frames (a second row for --compare) to FILE (.png) and exit")
+    parser.add_argument("--frames-shown", metavar="N", type=int,
+                        help=f"frames in the filmstrip, evenly spaced, first and last included "
+                             f"(default {DEFAULT_FRAMES_SHOWN} or all if fewer)")
+    parser.add_argument("--size", metavar="WxH", type=str,
+                        help=f"picture size in pixels (default {SCREENSHOT_SIZE[0]}x{SCREENSHOT_SIZE[1]}; for "
+                             f"--filmstrip the size of one frame, default {TILE_SIZE[0]}x{TILE_SIZE[1]})")
+    parser.add_argument("--ground", action="store_true", help="show the ground plane (off by default)")
+    parser.add_argument("--bending-weight", type=float, default=None,
+                        help="shell energy for the energy quantities (default: from DIR/report.json, else 1e-3)")
+    parser.add_argument("--mu", type=float, default=None, help="membrane mu (default: from the report, else 1)")
+    parser.add_argument("--lambda", dest="lam", type=float, default=None,
+                        help="membrane lambda (default: from the report, else 1)")
     parser.add_argument("--backend", choices=BACKENDS, default="auto",
-                        help="polyscope backend (openGL_mock renders nothing: for tests)")
+                        help="polyscope backend (default: EGL for pictures, a window otherwise; "
+                             "openGL_mock renders nothing: for tests)")
+
+
+DESCRIPTION = """\
+Show meshes or interpolation frames in polyscope, or render pictures of them without a window.
+
+  nric view A.ply B.ply                                  the meshes side by side
+  nric view --frames DIR                                 DIR/frame_000.ply ... with a frame slider
+  nric view --frames DIR --compare DIR2                  a second run beside the first, one time slider
+  nric view --frames DIR --frame 4 --screenshot OUT.png  one picture (needs no screen)
+  nric view --frames DIR --filmstrip OUT.png             a row of frames (needs no screen)
+
+--quantity paints NRIC values (dihedrals, lengths), step energies (membrane density per face, bending per
+edge), step changes (length-strain, dihedral-change) or the NRIC blend's integrability violation per vertex
+(blend-violation), with one colour range for every frame and both runs."""
 
 
 def add_parsers(subparsers) -> None:
     parser = add_command(subparsers, "view", handle_view, help="show meshes or interpolation frames (polyscope)",
-                         description=__doc__.split("\n\n")[1])
+                         description=DESCRIPTION)
     _add_arguments(parser)
 
 
-def handle_view(args) -> int:
+def _check_arguments(args) -> None:
     if bool(args.meshes) == bool(args.frames):
         raise UserError("give either MESH files or --frames DIR")
+    if args.compare is not None and not (args.frames or args.animate):
+        raise UserError("--compare DIR2 needs a sequence to compare with: --frames DIR or --animate MESH ...")
+    if args.frames_shown is not None and args.filmstrip is None:
+        raise UserError("--frames-shown needs --filmstrip FILE")
+    if args.size is not None and not (args.screenshot or args.filmstrip):
+        raise UserError("--size needs --screenshot FILE or --filmstrip FILE")
+    if args.size is not None:
+        _size(args.size)
+    for flag, path in (("--screenshot", args.screenshot), ("--filmstrip", args.filmstrip)):
+        if path is not None and path.suffix.lower() != ".png":
+            raise UserError(f"{flag}: expected a .png file name, got {str(path)!r}")
+    for flag, value in (("--bending-weight", args.bending_weight), ("--mu", args.mu), ("--lambda", args.lam)):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise UserError(f"{flag}: expected a finite non-negative number, got {value}")
+    if args.mu is not None and args.mu == 0:
+        raise UserError("--mu: expected a positive number, got 0")
+
+
+def _energy(args, folders) -> dict:
+    """Shell energy settings: the flags, else the first report found in ``folders``, else the defaults."""
+    from .reports import energy_settings, read_report
+
+    found = {}
+    for folder in folders:
+        path = Path(folder) / "report.json"
+        if path.is_file():
+            try:
+                found = energy_settings(read_report(path))
+            except (UserError, OSError) as exc:
+                log.warning("ignoring %s: %s", path, exc)
+                continue
+            if found:
+                log.debug("energy settings from %s: %s", path, found)
+                break
+    given = {"bending_weight": args.bending_weight, "mu": args.mu, "lam": args.lam}
+    return {**{"bending_weight": 1e-3, "mu": 1.0, "lam": 1.0}, **found,
+            **{k: v for k, v in given.items() if v is not None}}
+
+
+def _sequence_name(folder: Path) -> str:
+    from .reports import read_report
+
+    name = folder.resolve().name or str(folder)
+    path = folder / "report.json"
+    if path.is_file():
+        try:
+            method = read_report(path).get("method")
+        except (UserError, OSError):
+            method = None
+        if isinstance(method, str):
+            name = f"{name} ({method})"
+    return name
+
+
+def _shown_frames(n_frames: int, n_shown: int | None):
+    import numpy as np
+
+    if n_shown is None:
+        n_shown = min(n_frames, DEFAULT_FRAMES_SHOWN)
+    if not 1 <= n_shown <= n_frames:
+        raise UserError(f"--frames-shown: expected 1 to {n_frames} (the sequence has {n_frames} frames), "
+                        f"got {n_shown}")
+    if n_shown == 1:
+        return [0]
+    return [int(k) for k in np.round(np.linspace(0, n_frames - 1, n_shown)).astype(int)]
+
+
+def handle_view(args) -> int:
+    _check_arguments(args)
     try:
-        import_polyscope()
+        ps = import_polyscope()
     except ImportError as exc:
         raise UserError(str(exc)) from exc
+    from .render import start_polyscope
+
+    picture = args.screenshot or args.filmstrip
+    start_polyscope(ps, args.backend, window=picture is None)  # fail before loading anything
     configure_torch_threads()
     from nric.io import load_mesh, load_meshes
 
+    inputs = []
     if args.frames or args.animate:
         paths = frame_paths(args.frames) if args.frames else args.meshes
         V, F = load_meshes(paths)
-        name = str(args.frames) if args.frames else f"{paths[0].stem} .. {paths[-1].stem}"
+        name = _sequence_name(args.frames) if args.frames else f"{paths[0].stem} .. {paths[-1].stem}"
         meshes = [(name, V, F)]
-        log.info("showing %d frames of %s", len(V), name)
+        inputs += paths
     else:
         meshes = [(str(path), *load_mesh(path)) for path in args.meshes]
-    viewer = Viewer(meshes, edge_quantity=args.edges, side_by_side=not args.overlay, backend=args.backend)
-    if not 0 <= args.frame < viewer.n_frames:
-        raise UserError(f"--frame must lie in [0, {viewer.n_frames}), got {args.frame}")
-    viewer.set_frame(args.frame)
+        inputs += args.meshes
+    if args.compare is not None:
+        paths = frame_paths(args.compare)
+        meshes.append((_sequence_name(args.compare), *load_meshes(paths)))
+        inputs += paths
+    n_frames = max(len(V) if V.ndim == 3 else 1 for _, V, _ in meshes)  # the slider's length
+    if not 0 <= args.frame < n_frames:
+        raise UserError(f"--frame must lie in [0, {n_frames}), got {args.frame}")
+    shown = _shown_frames(n_frames, args.frames_shown) if args.filmstrip else None
+    if picture is not None:
+        from nric.io import check_output_path
+
+        picture.parent.mkdir(parents=True, exist_ok=True)
+        check_output_path(picture, inputs=inputs)
+    for name, V, _ in meshes:
+        if V.ndim == 3:
+            log.info("showing %d frames of %s", len(V), name)
+    energy = _energy(args, [p for p in (args.frames, args.compare) if p is not None])
+    viewer = Viewer(meshes, quantity=args.quantity, side_by_side=not (args.overlay or args.filmstrip),
+                    backend=args.backend, window=picture is None, ground=args.ground, energy=energy)
+    from .render import write_png
+
     if args.screenshot:
-        log.info("wrote %s", viewer.screenshot(args.screenshot))
+        size = _size(args.size) if args.size else SCREENSHOT_SIZE
+        write_png(args.screenshot, viewer.picture(args.frame, size), inputs=inputs)
+        log.info("wrote %s", args.screenshot)
+    elif args.filmstrip:
+        size = _size(args.size) if args.size else TILE_SIZE
+        write_png(args.filmstrip, viewer.filmstrip(shown, size), inputs=inputs)
+        log.info("wrote %s (frames %s)", args.filmstrip, ", ".join(map(str, shown)))
     else:
+        viewer.set_frame(args.frame)
         viewer.show()
     return 0
 
 
 def build_parser() -> ArgumentParser:
-    parser = ArgumentParser(prog="nric-view", description=__doc__.split("\n\n")[0], parents=[LOGGING_FLAGS])
+    parser = ArgumentParser(prog="nric-view", description=DESCRIPTION, parents=[LOGGING_FLAGS],
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_arguments(parser)
     parser.set_defaults(handler=handle_view)
     return parser
