@@ -475,3 +475,39 @@ def test_al_rejects_bad_input():
 
     with pytest.raises(NRICError, match="not finite at the start"):
         augmented_lagrangian(Infeasible(3), x0)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_solvers_converge_whatever_the_rounding_of_the_start(seed):
+    # A few ulps of difference in the start stand for another CPU's rounding: convergence must not hinge on
+    # them (it did: the unperturbed start stalled for 100 outer iterations while perturbed ones took 13-29).
+    problem = CircleQuartic(20)
+    x0 = problem.start()
+    if seed:
+        x0 = x0 * (1 + 4e-16 * np.random.default_rng(seed).standard_normal(problem.n))
+    al = augmented_lagrangian(problem, x0)
+    kkt = kkt_newton(problem, x0)
+    assert al.success and kkt.success, (al.message, kkt.message)
+    assert al.nit <= 16 and kkt.nit <= 14
+    np.testing.assert_allclose(al.x, kkt.x, rtol=0, atol=1e-8)
+
+
+def test_al_stops_when_x_stalls_at_the_precision_floor():
+    # Tolerances far below what rounding lets the subproblems resolve: the solve must say so, not spin.
+    problem = CircleQuartic(20)
+    result = augmented_lagrangian(problem, problem.start(), tol_constraint=1e-30, tol_optimality=1e-30, warn=False)
+    assert not result.success
+    assert "precision floor" in result.message and result.nit < 80  # max_outer is 100
+    assert result.constraint_violation < 1e-10
+
+
+def test_lsn_accepts_newton_steps_below_the_rounding_of_f():
+    # f = 1e8 + small quadratic: near the minimiser no energy comparison resolves a step, the gradient does.
+    class Offset(Rosenbrock):
+        def objective(self, x, order):
+            out = super().objective(x, order)
+            return out + 1e8 if order == 0 else (out[0] + 1e8,) + tuple(out[1:])
+
+    result = line_search_newton(Offset(10), np.ones(10) + 1e-3, tol=1e-12)
+    assert result.success, result.message
+    np.testing.assert_allclose(result.x, np.ones(10), rtol=0, atol=1e-12)

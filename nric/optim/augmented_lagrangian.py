@@ -43,6 +43,8 @@ from .problem import SolverResult, SolverStats
 __all__ = ["augmented_lagrangian"]
 
 # GOAST's line-search Newton settings inside its augmented Lagrangian (the reference implementation (Sassen et al. 2020) Sec. 6).
+# Subproblems in a row that leave x unchanged before the solve counts as stalled.
+_STALL_OUTER = 5
 _INNER = dict(shift_beta=1e-3, shift_increase=10.0, max_shift_tries=30, sigma=0.1, step_max=4.0, step_min=1e-15)
 
 
@@ -98,6 +100,7 @@ def augmented_lagrangian(
     inner_max_iter: int = 300,
     mask=None,
     spd_backend: str = "auto",
+    max_time: float | None = None,
     callback=None,
     warn: bool = True,
 ) -> SolverResult:
@@ -125,7 +128,9 @@ def augmented_lagrangian(
     mask : (n,) bool array, optional
         ``True`` marks unknowns fixed at their ``x0`` values (GOAST's boundary mask); their entries of
         ``grad L_A`` are left out of every test.
-    spd_backend : {"auto", "cholmod", "superlu"}
+    spd_backend : {"auto", "cvxopt", "cholespy", "superlu"}
+    max_time : float, optional
+        Wall-clock limit in seconds, checked before each subproblem.
     callback : callable(iteration, x, info_dict), optional
         Called at the start and after every outer iteration with the new entry of ``stats.history``.
     warn : bool
@@ -189,13 +194,18 @@ def augmented_lagrangian(
 
     info = record(0, 0)
     failed_inner = None
+    stalled = 0  # consecutive outer iterations in which the inner solver could not move x
     k = 0
     while k < max_outer and not converged():
+        if max_time is not None and time.perf_counter() - t_start > max_time:
+            failed_inner = f"time limit of {max_time:g} s reached"
+            break
         k += 1
         functional.lam, functional.mu = lam, mu
         inner = newton_minimize(functional, x, tol=tau, relative=False, max_iter=inner_max_iter, fixed=fixed,
                                 spd=spd, stats=stats, caller=caller, **_INNER)
         stats.n_inner_iterations += inner.n_iterations
+        stalled = stalled + 1 if np.array_equal(inner.x, x) else 0
         # inner.g is the masked grad L_A at inner.x for this lam and mu: no re-evaluation needed.
         x, grad_LA = inner.x, inner.g
         c = np.asarray(problem.constraints(x, 0), dtype=np.float64)
@@ -213,10 +223,19 @@ def augmented_lagrangian(
         info = record(k, inner.n_iterations)
         if failed_inner is not None:
             break
+        if stalled >= _STALL_OUTER and not converged():
+            # x has not moved for several subproblems: the multiplier and penalty updates alone cannot reach
+            # the tolerances, which are below what rounding lets the subproblems resolve.
+            failed_inner = (f"stalled at the precision floor: x unchanged for {stalled} outer iterations "
+                            f"(max |c| = {violation:.2e}, relative max |grad L_A| = "
+                            f"{info['relative_optimality']:.2e})")
+            break
 
     success = failed_inner is None and converged()
     if success:
         message = f"converged in {k} outer iterations ({stats.n_inner_iterations} Newton iterations)"
+    elif failed_inner is not None and failed_inner.startswith(("stalled", "time limit")):
+        message = failed_inner
     elif failed_inner is not None:
         message = f"subproblem of outer iteration {k} failed: {failed_inner}"
     else:

@@ -38,6 +38,12 @@ __all__ = ["line_search_newton", "armijo_step_length"]
 
 # GOAST's eps_red: a diagonal this close to zero counts as non-negative.
 _DIAGONAL_SLACK = 100.0 * np.finfo(np.float64).eps
+# Relative rounding error assumed for a computed objective value (a sum of many rounded terms).
+_VALUE_NOISE = 32.0 * np.finfo(np.float64).eps
+
+
+def _noise(f: float) -> float:
+    return _VALUE_NOISE * max(abs(f), np.finfo(np.float64).tiny)
 
 
 def line_search_newton(
@@ -201,8 +207,16 @@ def newton_minimize(objective, x, *, tol, relative, max_iter, fixed, shift_beta,
         direction = -factor.solve(g)
         if free is not None:
             direction *= free  # exact zeros already; this keeps roundoff off the fixed unknowns
-        step = armijo_step_length(energy_along(x, direction), f, float(g @ direction), step, sigma=sigma,
+        slope = float(g @ direction)
+        step = armijo_step_length(energy_along(x, direction), f, slope, step, sigma=sigma,
                                   step_min=step_min, step_max=step_max)
+        if step == 0.0 and abs(slope) <= _noise(f):
+            # The predicted decrease is below the rounding error of f, so no energy comparison can confirm a
+            # step; the Newton step is still right if it reduces the gradient (the floor of f is not the
+            # floor of grad f). Seen in the augmented Lagrangian near convergence: mu |c|^2 below eps |f|.
+            f_full, g_full = gradient_at(x + direction)
+            if f_full <= f + _noise(f) and np.linalg.norm(g_full) < grad_norm:
+                step = 1.0
         if step == 0.0:
             message = (f"line search failed at iteration {k}: no step length above step_min = {step_min:g} "
                        f"satisfies the Armijo condition (|grad|_2 = {grad_norm:.2e})")
