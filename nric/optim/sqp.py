@@ -35,7 +35,7 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import ConvergenceWarning
+from ..errors import ConvergenceWarning, NRICError
 from ..linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_order
 from .problem import SolverResult, SolverStats
 
@@ -53,9 +53,12 @@ def kkt_newton(
     tol_constraint: float = 1e-11,
     tol_optimality: float = 1e-8,
     max_iter: int = 100,
+    max_factorizations: int | None = None,
+    max_time: float | None = None,
     rho_ratio: float = 1e4,
     max_shift_tries: int = 30,
     spd_backend: str = "auto",
+    fallback: bool = True,
     callback=None,
     warn: bool = True,
 ) -> SolverResult:
@@ -71,28 +74,41 @@ def kkt_newton(
     tol_constraint : float
         Stop once ``max |c| <= tol_constraint`` and ...
     tol_optimality : float
-        ... ``max |grad L| <= tol_optimality * max(1, max |grad f(x0)|)``.
+        ... ``max |grad L| <= tol_optimality * s`` with ``s = max(max |grad f(x0)|, |f(x0)| / max |x0|)``
+        (relative, so the test means the same for any units of ``x`` and ``f``). Tolerances below what
+        rounding lets the iteration resolve end in a stall at the precision floor, which is detected and
+        reported (``success`` then says whether the floor is within 100 times the rounding level).
+    max_iter, max_factorizations, max_time : int, int, float
+        Caps on Newton iterations, factorisations (default ``10 * max_iter``) and wall-clock seconds.
     rho_ratio : float
         ``rho`` (weight of ``J^T J``) relative to the ratio of the mean diagonals of ``H_L`` and ``J^T J``.
+    fallback : bool
+        When the Newton iteration is stuck (no acceptable step after the recovery steps, or no progress for
+        several iterations above the precision floor), continue from the best iterate with the augmented
+        Lagrangian method (default); otherwise stop there with ``success=False``.
     callback : callable(iteration, x, info_dict), optional
 
     Returns
     -------
     SolverResult
+        On failure ``x`` is the best iterate seen (smallest KKT error), and ``message`` says why it stopped.
     """
     x = np.array(x0, dtype=np.float64)
     stats = SolverStats()
     spd = SPDSolver(spd_backend)
     m = problem.m
     t_start = time.perf_counter()
+    max_factorizations = 10 * max_iter if max_factorizations is None else int(max_factorizations)
 
     f, g, H = problem.objective(x, 2)
     stats.n_function_evaluations += 1
     stats.n_hessian_evaluations += 1
     if not np.isfinite(f):
-        raise ValueError("kkt_newton: the objective is not finite at the start point x0")
+        raise NRICError("kkt_newton: the objective is not finite at the start point x0")
     if m:
         c, J = problem.constraints(x, 1)
+        if not np.all(np.isfinite(c)):
+            raise NRICError("kkt_newton: the constraints are not finite at the start point x0")
     else:
         c, J = np.zeros(0), sp.csr_matrix((0, len(x)))
     projector = _MultiplierProjector(spd.backend) if m else None
@@ -100,12 +116,18 @@ def kkt_newton(
         projector.update(J)
     lam = projector.least_squares(J, g) if (lam0 is None and m) else (
         np.zeros(m) if lam0 is None else np.array(lam0, dtype=np.float64))
-    scale = max(1.0, float(np.abs(g).max(initial=0.0)))
+    scale = max(float(np.abs(g).max(initial=0.0)), abs(f) / max(float(np.abs(x).max(initial=0.0)), 1e-300))
+    scale = scale if scale > 0 else 1.0
+    noise = _Noise(m, c)
     system = None  # assembles H_L + shift I + rho J^T J
+    memory = _ShiftMemory()
     nu = 0.0  # l1 merit penalty
-    n_rounding_steps = 0
-    shift = 0.0
-    success, message = False, f"no convergence within {max_iter} iterations"
+    best = None
+    merits = []  # merit function value at every iterate, for the stall test
+    success, message, stuck = False, f"no convergence within {max_iter} iterations", None
+
+    def factorizations():
+        return spd.n_factorizations + (projector.spd.n_factorizations if projector is not None else 0)
 
     for it in range(max_iter + 1):
         grad_L = g - J.T @ lam if m else g
@@ -115,10 +137,32 @@ def kkt_newton(
                               "time": time.perf_counter() - t_start})
         if callback is not None:
             callback(it, x, stats.history[-1])
-        if viol <= tol_constraint and opt <= tol_optimality * scale:
+        error = max(viol / tol_constraint, opt / (tol_optimality * scale))
+        if best is None or error < best[0]:
+            best = (error, x, f, g, c, J, lam, viol, opt)
+        if error <= 1.0:
             success, message = True, f"converged in {it} iterations"
             break
+        merits.append(f + nu * float(np.abs(c).sum()))
         if it == max_iter:
+            break
+        if factorizations() >= max_factorizations:
+            message = f"factorisation limit of {max_factorizations} reached after {it} iterations"
+            break
+        if max_time is not None and time.perf_counter() - t_start > max_time:
+            message = f"time limit of {max_time:g} s reached after {it} iterations"
+            break
+        if _stalled(merits, noise.merit(f, nu), [h["violation"] for h in stats.history],
+                    [h["optimality"] for h in stats.history]):
+            viol_floor, opt_floor = _precision_floor(problem, x, lam, g, c, m, stats)
+            if viol <= max(tol_constraint, 100 * viol_floor) and opt <= max(tol_optimality * scale, 100 * opt_floor):
+                success = True
+                message = (f"converged to the precision floor in {it} iterations (max |c| = {viol:.2e}, "
+                           f"max |grad L| = {opt:.2e}; rounding alone moves them by {viol_floor:.1e} and "
+                           f"{opt_floor:.1e})")
+            else:
+                stuck = (f"no progress for {_STALL_WINDOW} iterations above the precision floor "
+                         f"(rounding level {viol_floor:.1e} for |c|, {opt_floor:.1e} for |grad L|)")
             break
         stats.n_iterations += 1
 
@@ -131,81 +175,202 @@ def kkt_newton(
             if spd.ordering is None:
                 spd.ordering = nested_dissection_order(system.pattern(H, HC, Jm),
                                                        getattr(problem, "dof_groups", None))
-        rho = system.choose_rho(H, HC, Jm, rho_ratio) if m else 0.0
-        factor, shift, rho = _factorize_with_shift(system, H, HC, Jm, rho, shift, spd, stats, max_shift_tries)
-        if factor is None:
-            message = "KKT matrix could not be made positive definite on the constraint null space"
-            break
-
-        def kkt_solve(rhs_g, rhs_c, lam_start, rtol=0.0):
-            return _solve_kkt(factor, J, rho, rhs_g, rhs_c, lam_start, stats=stats, rtol=rtol)
-
-        dx, lam_new = kkt_solve(g, c, lam, rtol=min(1e-3, max(viol, opt / scale) ** 2.0) if m else 0.0)
-        # l1 merit: penalty above the multipliers' size makes dx a descent direction.
-        c1 = float(np.abs(c).sum())
-        lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
-        nu = max(nu, 1.1 * lam_size + 1e-8)
-        phi = f + nu * c1
-        slope = float(g @ dx) - nu * c1
-        at_rounding_level = abs(slope) <= _ROUNDING * max(abs(phi), np.finfo(float).tiny)
-        if at_rounding_level:
-            n_rounding_steps += 1
-            if n_rounding_steps > 3:
-                # Several Newton steps in a row predicted changes below the rounding error of f without
-                # reaching the tolerances: the rest is noise in the evaluation of the gradient.
-                success = viol <= tol_constraint
-                message = (f"stopped at rounding level after {it} iterations (max |grad L| = {opt:.2e}, "
-                           f"max |c| = {viol:.2e})")
-                stats.n_iterations -= 1
+        system.new_iterate(Jm)
+        accepted = None
+        for attempt in range(1 + _MAX_RECOVERY):
+            # attempt 0: the Newton step; later attempts: a larger shift (shorter, more gradient-like steps,
+            # as a shrinking trust region would give) after a failed line search.
+            factor, shift, rho = _factorize_with_shift(system, H, HC, Jm, rho_ratio, memory, spd, stats,
+                                                       max_shift_tries, escalate=attempt)
+            if factor is None:
                 break
-        else:
-            n_rounding_steps = 0
-        if slope >= 0:  # roundoff near the solution: accept the Newton step as is
-            slope = -abs(slope)
-
-        alpha, accepted = 1.0, False
-        x_try = x + dx
-        f_try, c_try = _eval_trial(problem, x_try, m, stats)
-        phi_try = f_try + nu * float(np.abs(c_try).sum())
-        if phi_try <= phi + 1e-4 * slope:
-            accepted = True
-        elif at_rounding_level and phi_try <= phi + 8 * _ROUNDING * abs(phi):
-            # f cannot tell the step from no step; the Newton step is still right (it reduces the gradient).
-            accepted = True
-        elif m and np.isfinite(f_try):
-            # Second-order correction: pull the trial point back onto the constraints with the same factor.
-            dx_soc, _ = kkt_solve(np.zeros_like(g), c_try, np.zeros(m))
-            x_soc = x_try + dx_soc
-            f_soc, c_soc = _eval_trial(problem, x_soc, m, stats)
-            if f_soc + nu * float(np.abs(c_soc).sum()) <= phi + 1e-4 * slope:
-                x_try, f_try, c_try, accepted = x_soc, f_soc, c_soc, True
-        while not accepted:
-            alpha *= 0.5
-            if alpha < 1e-12:
+            rtol = min(1e-3, max(viol, opt / scale) ** 2.0) if m else 0.0
+            # Warm start from the minimum-norm multipliers: MINRES would otherwise keep (and grow) the parts of
+            # lam along redundant constraint combinations, which J^T cannot see here but the next J can.
+            lam_start = projector.project(J, lam) if m else lam
+            dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam_start, stats=stats, rtol=rtol)
+            # l1 merit: penalty above the multipliers' size makes dx a descent direction.
+            lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
+            nu = max(nu, 1.1 * lam_size + 1e-8)
+            accepted = _line_search(problem, x, f, g, c, J, dx, nu, noise, m, stats, factor, rho)
+            if accepted is not None:
                 break
-            x_try = x + alpha * dx
-            f_try, c_try = _eval_trial(problem, x_try, m, stats)
-            accepted = f_try + nu * float(np.abs(c_try).sum()) <= phi + 1e-4 * alpha * slope
-        if not accepted:
-            message = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
+            if factorizations() >= max_factorizations:
+                break
+        if accepted is None and m and viol > tol_constraint:
+            accepted = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats)
+            if accepted is not None:
+                lam_new = lam
+        if accepted is None:
+            if factor is None:
+                stuck = "the KKT matrix could not be made positive definite on the constraint null space"
+            else:
+                stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
             break
-        x = x_try
-        lam = lam + alpha * (lam_new - lam)
-        f, g, H = problem.objective(x, 2)
+        x_new, alpha = accepted
+        f, g, H = problem.objective(x_new, 2)
         stats.n_function_evaluations += 1
         stats.n_hessian_evaluations += 1
         if m:
-            c, J = problem.constraints(x, 1)
+            c, J = problem.constraints(x_new, 1)
             projector.update(J)
+            # The multipliers of the full step are as valid an estimate as the damped ones; keep the better.
+            lam_damped = lam + alpha * (lam_new - lam)
+            lam = min((lam_damped, lam_new), key=lambda v: float(np.abs(g - J.T @ v).max(initial=0.0)))
+        x = x_new
 
+    if stuck is not None:
+        error, x, f, g, c, J, lam, viol, opt = best
+        message = stuck
+        if fallback and m:
+            return _hand_over(problem, x, lam, stuck, stats, spd, projector, t_start, tol_constraint,
+                              tol_optimality * scale / max(float(np.abs(g - J.T @ lam).max(initial=0.0)), 1e-300),
+                              max_iter, max_time, spd_backend, callback, warn, best)
+    elif not success and best[0] < max(float(np.abs(c).max(initial=0.0)) / tol_constraint,
+                                       float(np.abs(g - J.T @ lam).max(initial=0.0)) / (tol_optimality * scale)):
+        error, x, f, g, c, J, lam, viol, opt = best
     viol = float(np.abs(c).max(initial=0.0))
     opt = float(np.abs(g - J.T @ lam).max(initial=0.0)) if m else float(np.abs(g).max(initial=0.0))
     stats.n_factorizations = spd.n_factorizations
-    if not success and warn:
-        warnings.warn(f"kkt_newton: {message} (max |c| = {viol:.2e}, max |grad L| = {opt:.2e})",
-                      ConvergenceWarning, stacklevel=2)
+    if not success:
+        message = _with_diagnosis(problem, x, message)
+        if warn:
+            warnings.warn(f"kkt_newton: {message} (max |c| = {viol:.2e}, max |grad L| = {opt:.2e})",
+                          ConvergenceWarning, stacklevel=2)
     return SolverResult(x=x, fun=float(f), lam=lam if m else None, constraint_violation=viol,
                         optimality=opt, success=success, message=message, stats=stats)
+
+
+_EPS = np.finfo(np.float64).eps
+_STALL_WINDOW = 8  # iterations without progress (beyond rounding) before the iteration counts as stalled
+_MAX_RECOVERY = 3  # larger shifts tried after a failed line search before other remedies
+
+
+class _Noise:
+    """Rounding levels of the merit function's parts: ``f`` relative, each ``c_i`` absolute."""
+
+    def __init__(self, m, c0):
+        self.c1 = 16 * _EPS * m * max(1.0, float(np.abs(c0).max(initial=0.0)))
+
+    def merit(self, f, nu):
+        return 32 * _EPS * abs(f) + nu * self.c1
+
+
+def _stalled(merits, merit_noise, violations, optimalities, window=_STALL_WINDOW):
+    """No decrease of the merit beyond rounding and no new best KKT residuals over the last ``window`` steps."""
+    if len(merits) <= window:
+        return False
+    recent = merits[-window - 1:]
+    if recent[0] - min(recent[1:]) > 10 * merit_noise:
+        return False
+    before_v, before_o = min(violations[:-window]), min(optimalities[:-window])
+    return min(violations[-window:]) >= 0.5 * before_v and min(optimalities[-window:]) >= 0.5 * before_o
+
+
+def _precision_floor(problem, x, lam, g, c, m, stats):
+    """How much rounding the unknowns by a few ulps moves ``max |c|`` and ``max |grad L|``: the floor below
+    which no iteration can push them."""
+    rng = np.random.default_rng(0)
+    x_near = x * (1 + 4 * _EPS * rng.choice([-1.0, 1.0], size=len(x)))
+    _, g_near = problem.objective(x_near, 1)
+    stats.n_function_evaluations += 1
+    if not m:
+        return 0.0, float(np.abs(g_near - g).max(initial=0.0))
+    c_near, J_near = problem.constraints(x_near, 1)
+    _, J = problem.constraints(x, 1)
+    grad_floor = np.abs((g_near - J_near.T @ lam) - (g - J.T @ lam)).max(initial=0.0)
+    return float(np.abs(c_near - c).max(initial=0.0)), float(grad_floor)
+
+
+def _line_search(problem, x, f, g, c, J, dx, nu, noise, m, stats, factor, rho):
+    """Backtracking on the l1 merit with one second-order correction; ``(x_new, alpha)`` or None.
+
+    Acceptance allows the rounding level of the merit on top of the Armijo decrease: near a solution (and for
+    near-isometric path steps) the predicted decrease can be far below what ``f`` and ``c`` resolve.
+    """
+    c1 = float(np.abs(c).sum())
+    phi = f + nu * c1
+    slope = float(g @ dx) - nu * c1
+    if slope >= 0:  # roundoff near the solution: accept the Newton step as is
+        slope = -abs(slope)
+    slack = noise.merit(f, nu)
+
+    def merit_at(x_try):
+        f_try, c_try = _eval_trial(problem, x_try, m, stats)
+        return f_try + nu * float(np.abs(c_try).sum()), f_try, c_try
+
+    x_try = x + dx
+    phi_try, f_try, c_try = merit_at(x_try)
+    if phi_try <= phi + 1e-4 * slope + slack:
+        return x_try, 1.0
+    if m and np.isfinite(f_try):
+        # Second-order correction: pull the trial point back onto the constraints with the same factor.
+        dx_soc, _ = _solve_kkt(factor, J, rho, np.zeros_like(g), c_try, np.zeros(m), stats=stats)
+        x_soc = x_try + dx_soc
+        if merit_at(x_soc)[0] <= phi + 1e-4 * slope + slack:
+            return x_soc, 1.0
+    alpha = 1.0
+    while alpha >= 1e-10:
+        alpha *= 0.5
+        x_try = x + alpha * dx
+        if merit_at(x_try)[0] <= phi + 1e-4 * alpha * slope + slack:
+            return x_try, alpha
+    return None
+
+
+def _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats):
+    """A minimum-norm Gauss-Newton step towards ``c = 0`` when the Newton step found no decrease of the merit:
+    accepted if it reduces ``sum |c|`` beyond rounding with a finite objective. ``(x_new, 1.0)`` or None."""
+    dx = -(J.T @ projector.factor.solve(c))
+    c1 = float(np.abs(c).sum())
+    alpha = 1.0
+    while alpha >= 1e-6:
+        f_try, c_try = _eval_trial(problem, x + alpha * dx, m, stats)
+        if np.isfinite(f_try) and float(np.abs(c_try).sum()) <= (1 - 1e-4 * alpha) * c1 - noise.c1:
+            return x + alpha * dx, 1.0
+        alpha *= 0.5
+    return None
+
+
+def _hand_over(problem, x, lam, reason, stats, spd, projector, t_start, tol_constraint, tol_optimality_rel,
+               max_iter, max_time, spd_backend, callback, warn, best):
+    """Continue a stuck KKT-Newton solve with the augmented Lagrangian method from its best iterate."""
+    from .augmented_lagrangian import augmented_lagrangian
+
+    left = None if max_time is None else max(max_time - (time.perf_counter() - t_start), 1.0)
+    offset = len(stats.history)
+
+    def relay(k, x_k, info):
+        info = dict(info, iteration=offset + k)
+        stats.history.append({key: info[key] for key in ("iteration", "f", "violation", "optimality", "time")})
+        if callback is not None:
+            callback(offset + k, x_k, info)
+
+    al = augmented_lagrangian(problem, x, lam0=lam, mu0=1e3, tol_constraint=tol_constraint,
+                              tol_optimality=min(max(tol_optimality_rel, 1e-12), 1.0), max_outer=max(max_iter, 10),
+                              inner_max_iter=50, spd_backend=spd_backend, max_time=left, callback=relay,
+                              warn=False)
+    stats.n_iterations += al.stats.n_iterations
+    stats.n_inner_iterations += al.stats.n_inner_iterations
+    stats.n_factorizations = spd.n_factorizations + al.stats.n_factorizations
+    message = f"KKT-Newton: {reason}; augmented Lagrangian from the best iterate: {al.message}"
+    x_out, lam_out, viol, opt, fun = al.x, al.lam, al.constraint_violation, al.optimality, al.fun
+    if not al.success and best[0] < max(viol / tol_constraint, 0.0):
+        _, x_out, fun, g, c, J, lam_out, viol, opt = best
+    if not al.success:
+        message = _with_diagnosis(problem, x_out, message)
+        if warn:
+            warnings.warn(f"kkt_newton: {message} (max |c| = {viol:.2e}, max |grad L| = {opt:.2e})",
+                          ConvergenceWarning, stacklevel=3)
+    return SolverResult(x=x_out, fun=float(fun), lam=lam_out, constraint_violation=viol, optimality=opt,
+                        success=al.success, message=message, stats=stats)
+
+
+def _with_diagnosis(problem, x, message):
+    """``message`` plus what the problem can say about ``x`` (e.g. degenerating shapes), if anything."""
+    diagnose = getattr(problem, "diagnose", None)
+    note = diagnose(x) if diagnose is not None else None
+    return f"{message}; {note}" if note else message
 
 
 def _eval_trial(problem, x, m, stats):
@@ -222,17 +387,21 @@ def _eval_trial(problem, x, m, stats):
 class _AugmentedSystem:
     """``M = H - HC + rho J^T J + shift I`` from sparse products and sums.
 
-    The pattern is the same every iteration in practice (the SPD backend re-analyses only if it changes), and
+    ``J^T J`` is formed once per iterate (:meth:`new_iterate`), not once per factorisation attempt. The
+    pattern is the same every iteration in practice (the SPD backend re-analyses only if it changes), and
     scipy's compiled kernels make one assembly a few milliseconds.
     """
 
     def __init__(self, H, HC, J):
         self.n = H.shape[0]
         self._eye = sp.identity(self.n, format="csr")
-        self._pattern = None
+        self.JtJ = None
 
     def matches(self, H, HC, J) -> bool:
         return H.shape[0] == self.n
+
+    def new_iterate(self, J) -> None:
+        self.JtJ = (J.T @ J).tocsr() if J is not None else None
 
     def pattern(self, H, HC, J) -> sp.csr_matrix:
         """Structure of ``M`` (for the fill-reducing ordering)."""
@@ -244,56 +413,89 @@ class _AugmentedSystem:
             P = P + (absJ.T @ absJ)
         return P.tocsr()
 
-    def choose_rho(self, H, HC, J, ratio) -> float:
+    def choose_rho(self, H, HC, ratio) -> float:
         """``rho`` balancing the mean diagonals of ``H_L`` and ``J^T J``, times ``ratio``."""
-        dj = np.asarray(J.multiply(J).sum(axis=0)).ravel()
-        mean_j = float(dj.mean())
+        mean_j = float(self.JtJ.diagonal().mean()) if self.JtJ is not None else 0.0
         if mean_j <= 0:
             return 0.0
         return ratio * self.mean_abs_diagonal(H, HC) / mean_j
 
-    def assemble(self, H, HC, J, rho: float, shift: float) -> sp.csr_matrix:
+    def assemble(self, H, HC, rho: float, shift: float) -> sp.csr_matrix:
         M = H - HC if HC is not None else H.copy()
-        if J is not None and rho:
-            M = M + rho * (J.T @ J)
+        if self.JtJ is not None and rho:
+            M = M + rho * self.JtJ
         if shift:
             M = M + shift * self._eye
         return M.tocsr()
 
     def mean_abs_diagonal(self, H, HC) -> float:
         dh = H.diagonal() - (HC.diagonal() if HC is not None else 0.0)
-        return max(float(np.abs(dh).mean()), 1e-12)
+        return max(float(np.abs(dh).mean()), 1e-300)
 
 
-def _factorize_with_shift(system, H, HC, J, rho, shift, spd, stats, max_tries, rho_growth=(100.0, 100.0)):
+class _ShiftMemory:
+    """What the inertia correction needed last time: the growth of ``rho`` and the shift (reused so that the
+    same failing factorisations are not repeated every iteration)."""
+
+    def __init__(self):
+        self.rho_factor = 1.0
+        self.shift = 0.0  # of the last successful normal attempt
+        self.current = 0.0  # of the last successful attempt this iteration (escalations start from it)
+
+
+def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_tries, escalate=0,
+                          rho_growth=100.0, max_rho_factor=1e4):
     """Cholesky of ``H_L + shift I + rho J^T J``; on failure grow ``rho``, then the shift.
 
     A failure with a modest ``rho`` often only means that ``rho J^T J`` does not yet outweigh negative
     curvature of ``H_L`` across nearly redundant constraint directions: a larger ``rho`` fixes that without
-    biasing the step. Only if that is not enough is ``H_L`` shifted (inertia correction). Returns
-    ``(factor, shift, rho)``; ``factor`` is None if nothing worked.
+    biasing the step. Only if that is not enough is ``H_L`` shifted (inertia correction), starting from a
+    quarter of the last shift that worked (as interior point codes do). ``escalate = k > 0`` asks for a
+    shift at least ``10^k`` times the last one (after a failed line search). Returns ``(factor, shift, rho)``;
+    ``factor`` is None if nothing worked within ``max_tries`` shifts.
     """
-    diag_scale = system.mean_abs_diagonal(H, HC)
-    attempts = [rho * g for g in np.cumprod((1.0,) + tuple(rho_growth))] if J is not None else [rho]
-    rho_last = attempts[-1]
-    for rho_try in attempts:
+    diag = system.mean_abs_diagonal(H, HC)
+    base = system.choose_rho(H, HC, rho_ratio) if J is not None else 0.0
+
+    def attempt(rho_factor, shift):
         try:
-            factor = spd.factorize(system.assemble(H, HC, J, rho_try, 0.0))
-            return factor, 0.0, rho_try
+            factor = spd.factorize(system.assemble(H, HC, base * rho_factor, shift))
         except NotPositiveDefiniteError:
-            pass
-    # Restart the shift search from a reduced previous shift (as interior point codes do); a first shift
-    # starts at 1e-4 of the mean diagonal and grows faster, since its size is not known yet.
-    first = shift == 0.0
-    trial = 1e-4 * diag_scale if first else max(1e-8 * diag_scale, shift / 3.0)
+            return None
+        stats.max_shift = max(stats.max_shift, shift)
+        memory.current = shift
+        return factor, shift, base * rho_factor
+
+    if escalate:
+        trial, growth = max(memory.current, 1e-4 * diag) * 10.0 ** escalate, 10.0
+    elif memory.shift == 0.0:
+        rho_factor = memory.rho_factor
+        while True:
+            done = attempt(rho_factor, 0.0)
+            if done is not None:
+                memory.rho_factor = rho_factor
+                return done
+            if J is None or rho_factor >= max_rho_factor:
+                break
+            rho_factor = min(rho_factor * rho_growth, max_rho_factor)
+        memory.rho_factor = rho_factor
+        trial, growth = 1e-4 * diag, 10.0  # its size is not known yet: start small, grow fast
+    else:
+        trial, growth = memory.shift / 4.0, 8.0
+        if trial < 1e-7 * diag:
+            done = attempt(memory.rho_factor, 0.0)
+            if done is not None:
+                memory.shift = 0.0
+                return done
+            trial = 1e-7 * diag
     for _ in range(max_tries):
-        try:
-            factor = spd.factorize(system.assemble(H, HC, J, rho_last, trial))
-            stats.max_shift = max(stats.max_shift, trial)
-            return factor, trial, rho_last
-        except NotPositiveDefiniteError:
-            trial *= 10.0 if first else 8.0
-    return None, trial, rho_last
+        done = attempt(memory.rho_factor, trial)
+        if done is not None:
+            if not escalate:
+                memory.shift = trial
+            return done
+        trial *= growth
+    return None, trial, base * memory.rho_factor
 
 
 def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60):
