@@ -34,8 +34,8 @@ pullback ``p . (x (x) y) = (conj(x) (x) p) . y = (p (x) conj(y)) . x`` (exact fo
 vector-Jacobian product costs two quaternion products per ring entry and the Hessian contraction
 ``sum_r lam_r Hess(G_r)`` costs ``O(m^2)`` per vertex with incremental middle products.
 
-Vertices of every valence are processed together: rings are padded to the largest valence with identity
-quaternions, and the loops run over ring positions only.
+Interior vertices are processed in groups of equal valence, so nothing is padded: loops run over the valence
+groups and, within a group, over ring positions; memory and work are those of the rings themselves.
 
 References
 ----------
@@ -105,12 +105,47 @@ def _stack(ps, dim: int):
     return tuple(torch.stack([p[i] for p in ps], dim=dim) for i in range(4))
 
 
+def _same_batch(tensors) -> bool:
+    return len({t.shape[:-2] for t in tensors}) == 1
+
+
+def _broadcast_batch(tensors):
+    batch = broadcast_shapes(*(t.shape[:-2] for t in tensors))
+    return [t.expand(*batch, *t.shape[-2:]) for t in tensors]
+
+
+def _broadcast_pair(a, b, n_trailing_b):
+    batch = broadcast_shapes(a.shape[:-1], b.shape[:-n_trailing_b])
+    return a.expand(*batch, a.shape[-1]), b.expand(*batch, *b.shape[-n_trailing_b:])
+
+
 # --------------------------------------------------------------------------- the operator
+class _RingGroup:
+    """The interior vertices of one valence ``W``, their ring index arrays laid out ``(W, n_group)``.
+
+    Grouping by valence means no padding: the work and memory of every operation are those of the rings
+    themselves (a mesh with a few high-valence poles no longer pays the largest valence for every vertex).
+    """
+
+    def __init__(self, topo: Topology, rings, members: np.ndarray, valence: int):
+        self.W = int(valence)
+        self.members = members  # positions r in the interior-vertex order (constraint rows 3r .. 3r + 2)
+        self.n = len(members)
+        E = topo.n_edges
+        face = rings.faces[members, : self.W]
+        local = rings.local[members, : self.W]
+        self.edge_in = np.ascontiguousarray(rings.edges[members, : self.W].T)  # e_k: carries theta and side a
+        self.edge_out = np.ascontiguousarray(topo.face_edges[face, (local + 1) % 3].T)  # e_{k+1}: side b
+        self.edge_opposite = np.ascontiguousarray(topo.face_edges[face, local].T)  # side c
+        self.gather = np.stack([E + self.edge_in, self.edge_in, self.edge_out, self.edge_opposite])  # (4, W, n)
+
+
 class Integrability:
     """Quaternion integrability operator of one topology, with its index arrays and sparsity patterns.
 
     Build once per :class:`~nric.topology.Topology` (or use :func:`integrability`, which caches one on the
     topology) and evaluate on many ``z``: every method takes ``z`` with any leading batch dimensions.
+    Interior vertices are processed in groups of equal valence (loops run over ring positions of a group).
 
     Parameters
     ----------
@@ -129,31 +164,14 @@ class Integrability:
             raise TypeError(f"topo: expected a nric.Topology, got {type(topo).__name__}")
         self.topo = topo
         rings = topo.one_rings
-        n_edges = topo.n_edges
         self.n_interior = len(rings.vertices)
         self.n_constraints = 3 * self.n_interior
-        self.n_variables = 2 * n_edges
-        self.max_valence = rings.faces.shape[1] if self.n_interior else 0
-        mask = rings.mask
-        face = np.where(mask, rings.faces, 0)
-        local = np.where(mask, rings.local, 0)
-        # Layout (ring position, vertex): slices at one ring position are contiguous.
-        self._mask = np.ascontiguousarray(mask.T)
-        self._edge_in = np.where(mask, rings.edges, -1).T.copy()  # e_k: carries theta and side a
-        self._edge_out = np.where(mask, topo.face_edges[face, (local + 1) % 3], -1).T.copy()  # e_{k+1}: side b
-        self._edge_opposite = np.where(mask, topo.face_edges[face, local], -1).T.copy()  # side c
-        self._last = (rings.valence - 1).astype(np.int64)
-        # Gather index into z_ext = [z, 0, 1]: padded entries read theta = 0 and equilateral sides 1, 1, 1,
-        # which keeps every padded derivative finite; their quaternions are replaced by the identity.
-        pad_theta, pad_len = 2 * n_edges, 2 * n_edges + 1
-        self._gather = np.stack(
-            [
-                np.where(self._mask, n_edges + self._edge_in, pad_theta),
-                np.where(self._mask, self._edge_in, pad_len),
-                np.where(self._mask, self._edge_out, pad_len),
-                np.where(self._mask, self._edge_opposite, pad_len),
-            ]
-        )
+        self.n_variables = 2 * topo.n_edges
+        valence = np.asarray(rings.valence, np.int64)
+        self.max_valence = int(valence.max()) if self.n_interior else 0
+        self.groups = [_RingGroup(topo, rings, np.flatnonzero(valence == w), w) for w in np.unique(valence)]
+        order = np.concatenate([g.members for g in self.groups]) if self.groups else np.zeros(0, np.int64)
+        self._inverse = np.argsort(order)  # group-concatenated vertex order -> interior order
         self._device_cache: dict = {}
 
     # ------------------------------------------------------------------ index tensors per device
@@ -162,9 +180,9 @@ class Integrability:
         if key not in self._device_cache:
             t = lambda a: torch.tensor(np.array(a), dtype=torch.long, device=device)  # noqa: E731
             self._device_cache[key] = {
-                "gather_flat": t(self._gather.reshape(-1)),
-                "mask": torch.tensor(np.array(self._mask), device=device),
-                "last": t(self._last),
+                "gather": [t(g.gather.reshape(-1)) for g in self.groups],
+                "members": [t(g.members) for g in self.groups],
+                "inverse": t(self._inverse),
             }
         return self._device_cache[key]
 
@@ -175,25 +193,18 @@ class Integrability:
         return cache[name]
 
     # ------------------------------------------------------------------ shared pieces
-    def _quaternions(self, z: torch.Tensor, order: int):
-        """Ring quaternions (identity at padding) and their derivative pieces, each ``(..., W, n_interior)``."""
-        idx = self._idx(z.device)
-        pad = z.new_tensor([0.0, 1.0]).expand(*z.shape[:-1], 2)
+    def _quaternions(self, z: torch.Tensor, gi: int, order: int):
+        """Ring quaternions of group ``gi`` and their derivative pieces, each ``(..., W, n_group)``."""
+        g = self.groups[gi]
         # index_select is several times faster than advanced indexing for large index arrays.
-        ring = torch.cat([z, pad], dim=-1).index_select(-1, idx["gather_flat"])
-        ring = ring.unflatten(-1, self._gather.shape)  # (..., 4, W, n)
+        ring = z.index_select(-1, self._idx(z.device)["gather"][gi]).unflatten(-1, g.gather.shape)
         theta, a, b, c = ring.unbind(-3)
         parts = _local_quaternion_parts(theta, a, b, c, order)
-        mask = idx["mask"]
-        w, x, y, zc = parts.q
-        q = (
-            torch.where(mask, w, 1.0), torch.where(mask, x, 0.0), torch.where(mask, y, 0.0), torch.where(mask, zc, 0.0)
-        )
-        return q, parts
+        return parts.q, parts
 
-    def _pre_post(self, q):
+    @staticmethod
+    def _pre_post(q, W):
         """``pre_k = q_0 ... q_{k-1}`` and ``post_k = q_{k+1} ... q_{W-1}`` stacked as ``(..., W, n)``."""
-        W = self.max_valence
         one = torch.ones_like(q[0][..., 0, :])
         zero = torch.zeros_like(one)
         identity = (one, zero, zero, zero)
@@ -205,62 +216,70 @@ class Integrability:
             post.append(_qmul(_at(q, k), post[-1]))
         return _stack(pre, -2), _stack(post[::-1], -2)
 
-    def _prev(self, x: torch.Tensor, dim: int) -> torch.Tensor:
-        """``y[.., l, .., r] = x[.., prev_l, .., r]`` with ``prev_l = l - 1`` cyclically within each ring.
+    @staticmethod
+    def _prev(x: torch.Tensor, dim: int) -> torch.Tensor:
+        """``y[.., l, ..] = x[.., l - 1, ..]`` cyclically along the ring position axis ``dim``."""
+        return torch.roll(x, 1, dims=dim)
 
-        ``x`` has the ring position at ``dim`` and the vertex last. Padded positions get arbitrary values.
-        """
-        dim = dim % x.ndim
-        last = self._idx(x.device)["last"]
-        shape = [1] * x.ndim
-        shape[-1] = last.shape[0]
-        index_shape = list(x.shape)
-        index_shape[dim] = 1
-        first = torch.gather(x, dim, last.view(shape).expand(index_shape))
-        return torch.cat([first, x.narrow(dim, 0, x.shape[dim] - 1)], dim=dim)
+    def _to_interior_order(self, per_group, z_like: torch.Tensor) -> torch.Tensor:
+        """Concatenate per-group ``(..., n_group, 3)`` blocks and flatten to ``(..., 3 * n_interior)``."""
+        joined = torch.cat(per_group if _same_batch(per_group) else _broadcast_batch(per_group), dim=-2)
+        return joined.index_select(-2, self._idx(z_like.device)["inverse"]).flatten(-2)
 
     def _values_plain(self, z: torch.Tensor) -> torch.Tensor:
         """``G(z)`` as plain differentiable torch ops (NaN mapped to ``+inf``)."""
         if self.n_interior == 0:
             return z.new_zeros(*z.shape[:-1], 0)
-        q, _ = self._quaternions(z, 0)
-        P = _at(q, 0)
-        for k in range(1, self.max_valence):
-            P = _qmul(P, _at(q, k))
-        G = torch.stack(P[1:], dim=-1).flatten(-2)
+        out = []
+        for gi, g in enumerate(self.groups):  # loop over valence groups
+            q, _ = self._quaternions(z, gi, 0)
+            P = _at(q, 0)
+            for k in range(1, g.W):
+                P = _qmul(P, _at(q, k))
+            out.append(torch.stack(P[1:], dim=-1))
+        G = self._to_interior_order(out, z)
         return torch.where(torch.isnan(G), torch.inf, G)
 
     def _vjp(self, z: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """``J(z)^T w`` in differentiable torch ops, ``w`` of shape ``(..., 3 * n_interior)``."""
         if self.n_interior == 0:
             return z.new_zeros(broadcast_shapes(z.shape, (*w.shape[:-1], 1)))
-        q, parts = self._quaternions(z, 1)
-        pre, post = self._pre_post(q)
-        wx, wy, wz = w.unflatten(-1, (self.n_interior, 3)).unsqueeze(-3).unbind(-1)  # (..., 1, n)
-        u = (torch.zeros_like(wx), wx, wy, wz)
-        g = _qmul(_qmul(_conj(pre), u), _conj(post))  # w . (pre X post) = g . X
-        g_theta = _dot(g, parts.q_theta)
-        g_gamma = _dot(g, parts.q_gamma)
-        ga, gb, gc = parts.gamma_grad
-        src = torch.stack(torch.broadcast_tensors(g_theta, g_gamma * ga, g_gamma * gb, g_gamma * gc), dim=-3)
-        out = src.new_zeros(*src.shape[:-3], self.n_variables + 2)
-        out = out.index_add(-1, self._idx(z.device)["gather_flat"], src.flatten(-3))
-        return out[..., : self.n_variables]
+        idx = self._idx(z.device)
+        w3 = w.unflatten(-1, (self.n_interior, 3))
+        out = None
+        for gi, g in enumerate(self.groups):  # loop over valence groups
+            q, parts = self._quaternions(z, gi, 1)
+            pre, post = self._pre_post(q, g.W)
+            wx, wy, wz = w3.index_select(-2, idx["members"][gi]).unsqueeze(-3).unbind(-1)  # (..., 1, n_g)
+            u = (torch.zeros_like(wx), wx, wy, wz)
+            gq = _qmul(_qmul(_conj(pre), u), _conj(post))  # w . (pre X post) = gq . X
+            g_theta = _dot(gq, parts.q_theta)
+            g_gamma = _dot(gq, parts.q_gamma)
+            ga, gb, gc = parts.gamma_grad
+            src = torch.stack(torch.broadcast_tensors(g_theta, g_gamma * ga, g_gamma * gb, g_gamma * gc), dim=-3)
+            if out is None:
+                out = src.new_zeros(*src.shape[:-3], self.n_variables)
+            else:
+                out, src = _broadcast_pair(out, src, 3)
+            out = out.index_add(-1, idx["gather"][gi], src.flatten(-3))
+        return out
 
     def _jvp(self, z: torch.Tensor, z_dot: torch.Tensor) -> torch.Tensor:
         """``J(z) z_dot`` in differentiable torch ops (forward-mode rule of :meth:`values`)."""
         if self.n_interior == 0:
             return z_dot.new_zeros(*broadcast_shapes(z.shape[:-1], z_dot.shape[:-1]), 0)
-        q, parts = self._quaternions(z, 1)
-        pre, post = self._pre_post(q)
-        pad = z_dot.new_zeros(2).expand(*z_dot.shape[:-1], 2)
-        ring = torch.cat([z_dot, pad], dim=-1).index_select(-1, self._idx(z.device)["gather_flat"])
-        theta_dot, a_dot, b_dot, c_dot = ring.unflatten(-1, self._gather.shape).unbind(-3)
-        ga, gb, gc = parts.gamma_grad
-        gamma_dot = ga * a_dot + gb * b_dot + gc * c_dot
-        q_dot = tuple(qt * theta_dot + qg * gamma_dot for qt, qg in zip(parts.q_theta, parts.q_gamma))
-        G_dot = _qmul_vector(_qmul(pre, q_dot), post)
-        return torch.stack([c.sum(-2) for c in G_dot], dim=-1).flatten(-2)
+        out = []
+        for gi, g in enumerate(self.groups):  # loop over valence groups
+            q, parts = self._quaternions(z, gi, 1)
+            pre, post = self._pre_post(q, g.W)
+            ring = z_dot.index_select(-1, self._idx(z.device)["gather"][gi]).unflatten(-1, g.gather.shape)
+            theta_dot, a_dot, b_dot, c_dot = ring.unbind(-3)
+            ga, gb, gc = parts.gamma_grad
+            gamma_dot = ga * a_dot + gb * b_dot + gc * c_dot
+            q_dot = tuple(qt * theta_dot + qg * gamma_dot for qt, qg in zip(parts.q_theta, parts.q_gamma))
+            G_dot = _qmul_vector(_qmul(pre, q_dot), post)
+            out.append(torch.stack([c.sum(-2) for c in G_dot], dim=-1))
+        return self._to_interior_order(out, z)
 
     # ------------------------------------------------------------------ values
     def values(self, z) -> torch.Tensor:
@@ -281,21 +300,25 @@ class Integrability:
     # ------------------------------------------------------------------ Jacobian
     @cached_property
     def _jacobian_layout(self):
-        """CSR pattern and the gather ``perm`` from the local layout ``(3 rows, 3 kinds, W, n)``.
+        """CSR pattern and the gather ``perm`` from the group-concatenated local layout.
 
-        Kinds: 0 the length of ``e_k`` (both entries holding it summed), 1 the length of the opposite edge of
-        ``t_k``, 2 the angle of ``e_k``. In a manifold ring these columns never coincide, so after summing the
-        two entries of each ring-edge length every ``(row, col)`` is unique.
+        Per group the local layout is ``(3 rows, 3 kinds, W, n_group)``; kinds: 0 the length of ``e_k`` (both
+        entries holding it summed), 1 the length of the opposite edge of ``t_k``, 2 the angle of ``e_k``. In a
+        manifold ring these columns never coincide, so after summing the two entries of each ring-edge length
+        every ``(row, col)`` is unique.
         """
-        n, W, E = self.n_interior, self.max_valence, self.topo.n_edges
-        rows = np.broadcast_to((3 * np.arange(n) + np.arange(3)[:, None])[:, None, None, :], (3, 3, W, n))
-        cols = np.stack([self._edge_in, self._edge_opposite, E + self._edge_in])  # (3, W, n)
-        cols = np.broadcast_to(cols[None], (3, 3, W, n))
-        valid = np.broadcast_to(self._mask[None, None], (3, 3, W, n))
-        flat = np.flatnonzero(valid.reshape(-1))
-        r, c = rows.reshape(-1)[flat], cols.reshape(-1)[flat]
-        order = np.lexsort((c, r))
-        r, c, perm = r[order], c[order], flat[order]
+        E = self.topo.n_edges
+        rows_all, cols_all = [], []
+        for g in self.groups:
+            W, n = g.W, g.n
+            rows = (3 * g.members + np.arange(3)[:, None])[:, None, None, :]  # (3, 1, 1, n)
+            rows_all.append(np.broadcast_to(rows, (3, 3, W, n)).reshape(-1))
+            cols = np.stack([g.edge_in, g.edge_opposite, E + g.edge_in])  # (3, W, n)
+            cols_all.append(np.broadcast_to(cols[None], (3, 3, W, n)).reshape(-1))
+        r = np.concatenate(rows_all) if rows_all else np.zeros(0, np.int64)
+        c = np.concatenate(cols_all) if cols_all else np.zeros(0, np.int64)
+        perm = np.lexsort((c, r))
+        r, c = r[perm], c[perm]
         key = r * (2 * E) + c
         if len(key) > 1 and not np.all(np.diff(key) > 0):
             raise RuntimeError("integrability: repeated Jacobian entries in a ring (the topology is not manifold)")
@@ -340,20 +363,23 @@ class Integrability:
     def _values_and_jacobian(self, z: torch.Tensor):
         if self.n_interior == 0:
             return z.new_zeros(*z.shape[:-1], 0), z.new_zeros(*z.shape[:-1], 0)
-        q, parts = self._quaternions(z, 1)
-        pre, post = self._pre_post(q)
-        G = torch.stack(_qmul_vector(_at(pre, -1), _at(q, -1)), dim=-1).flatten(-2)
+        values, local_all = [], []
+        for gi, g in enumerate(self.groups):  # loop over valence groups
+            q, parts = self._quaternions(z, gi, 1)
+            pre, post = self._pre_post(q, g.W)
+            values.append(torch.stack(_qmul_vector(_at(pre, -1), _at(q, -1)), dim=-1))
+            x_theta = _qmul_vector(_qmul(pre, parts.q_theta), post)
+            x_gamma = _qmul_vector(_qmul(pre, parts.q_gamma), post)
+            ga, gb, gc = parts.gamma_grad
+            local = []
+            for i in range(3):
+                side_length = x_gamma[i] * ga + self._prev(x_gamma[i] * gb, -2)
+                local.append(torch.stack([side_length, x_gamma[i] * gc, x_theta[i]], dim=-3))
+            local_all.append(torch.stack(local, dim=-4).flatten(-4))  # (..., 3 rows * 3 kinds * W * n_g)
+        G = self._to_interior_order(values, z)
         G = torch.where(torch.isnan(G), torch.inf, G)
-        x_theta = _qmul_vector(_qmul(pre, parts.q_theta), post)
-        x_gamma = _qmul_vector(_qmul(pre, parts.q_gamma), post)
-        ga, gb, gc = parts.gamma_grad
-        local = []
-        for i in range(3):
-            side_length = x_gamma[i] * ga + self._prev(x_gamma[i] * gb, -2)
-            local.append(torch.stack([side_length, x_gamma[i] * gc, x_theta[i]], dim=-3))
-        local = torch.stack(local, dim=-4)  # (..., 3 rows, 3 kinds, W, n)
         perm = self._idx_lazy(z.device, "jac_perm", lambda: self._jacobian_layout[2])
-        return G, local.flatten(-4).index_select(-1, perm)
+        return G, torch.cat(local_all, dim=-1).index_select(-1, perm)
 
     def jacobian(self, z, *, check: bool = True) -> sp.csr_matrix:
         """Sparse Jacobian ``dG/dz`` of one ``z``, shape ``(3 * n_interior_vertices, 2 * n_edges)``.
@@ -373,49 +399,36 @@ class Integrability:
     # ------------------------------------------------------------------ Hessian contraction
     @cached_property
     def _hessian_layout(self):
-        """Pattern of ``sum_r lam_r Hess(G_r)`` and scatter maps into it.
+        """Pattern of ``sum_r lam_r Hess(G_r)`` and the scatter map into it.
 
         Local DOFs of a vertex, layout ``(3 kinds, W)``: the angle of ``e_k``, the length of ``e_k``, the
         length of the edge opposite in ``t_k``. Every pair of local DOFs couples (each entry couples with
-        every other through the product), so the pattern is the union of dense per-vertex blocks. ``cross``
-        maps the merged local block ``(3, W, 3, W, n)`` and ``diag`` the per-entry second-derivative blocks
-        ``(4 vars, 4 vars, W, n)`` (vars ``theta, a, b, c``) to pattern slots; ``nnz`` is a dump slot.
+        every other through the product), so the pattern is the union of dense per-vertex blocks. The map
+        sends, group after group, the merged local block ``(3, W, 3, W, n_group)`` and then the per-entry
+        second-derivative blocks ``(4 vars, 4 vars, W, n_group)`` (vars ``theta, a, b, c``) to pattern slots.
         """
-        n, W, E = self.n_interior, self.max_valence, self.topo.n_edges
-        n_var = self.n_variables
-        m = self._mask
-        local_cols = np.stack([
-            np.where(m, E + self._edge_in, -1), np.where(m, self._edge_in, -1), np.where(m, self._edge_opposite, -1)
-        ])  # (3, W, n)
-        pr = local_cols[:, :, None, None, :]
-        pc = local_cols[None, None, :, :, :]
-        valid = (pr >= 0) & (pc >= 0)
-        key = np.where(valid, pr * n_var + pc, -1).reshape(-1)
-        keys, inverse = np.unique(key[key >= 0], return_inverse=True)
-        nnz = len(keys)
-        cross = np.full(key.shape, nnz, np.int64)
-        cross[key >= 0] = inverse
-        var_cols = np.stack([
-            np.where(m, E + self._edge_in, -1), np.where(m, self._edge_in, -1),
-            np.where(m, self._edge_out, -1), np.where(m, self._edge_opposite, -1)
-        ])  # (4, W, n)
-        vr, vc = var_cols[:, None], var_cols[None, :]
-        dvalid = ((vr >= 0) & (vc >= 0)).reshape(-1)
-        dkey = (vr * n_var + vc).reshape(-1)
-        diag = np.full(dkey.shape, nnz, np.int64)
-        diag[dvalid] = np.searchsorted(keys, dkey[dvalid])
+        E, n_var = self.topo.n_edges, self.n_variables
+        keys_cross, keys_diag = [], []
+        for g in self.groups:
+            local_cols = np.stack([E + g.edge_in, g.edge_in, g.edge_opposite])  # (3, W, n)
+            keys_cross.append((local_cols[:, :, None, None, :] * n_var + local_cols[None, None]).reshape(-1))
+            var_cols = np.stack([E + g.edge_in, g.edge_in, g.edge_out, g.edge_opposite])  # (4, W, n)
+            keys_diag.append((var_cols[:, None] * n_var + var_cols[None, :]).reshape(-1))
+        parts = [k for pair in zip(keys_cross, keys_diag) for k in pair]
+        all_keys = np.concatenate(parts) if parts else np.zeros(0, np.int64)
+        keys, scatter = np.unique(all_keys, return_inverse=True)
         rows, cols = keys // n_var, keys % n_var
         indptr = np.zeros(n_var + 1, np.int64)
         np.cumsum(np.bincount(rows, minlength=n_var), out=indptr[1:])
-        for a in (rows, cols, indptr, cross, diag):
+        for a in (rows, cols, indptr, scatter):
             a.setflags(write=False)
-        return rows, cols, indptr, cross, diag
+        return rows, cols, indptr, scatter
 
     @property
     def hessian_pattern(self):
         """``(rows, cols)`` of the Hessian contraction in the ``2E x 2E`` space: unique, CSR order, both
         triangles (the pattern is symmetric)."""
-        rows, cols, _, _, _ = self._hessian_layout
+        rows, cols, _, _ = self._hessian_layout
         return rows, cols
 
     @property
@@ -443,10 +456,22 @@ class Integrability:
         batch = broadcast_shapes(z.shape[:-1], lam.shape[:-1])
         if self.n_interior == 0:
             return z.new_zeros(*batch, 0)
-        W = self.max_valence
-        q, parts = self._quaternions(z, 2)
-        pre, post = self._pre_post(q)
-        lx, ly, lz = lam.unflatten(-1, (self.n_interior, 3)).unsqueeze(-3).unbind(-1)
+        idx = self._idx(z.device)
+        lam3 = lam.unflatten(-1, (self.n_interior, 3))
+        pieces = []
+        for gi, g in enumerate(self.groups):  # loop over valence groups
+            full, diag = self._group_hessian(z, lam3.index_select(-2, idx["members"][gi]), gi)
+            pieces += [full.expand(*batch, *full.shape[-5:]).flatten(-5), diag.expand(*batch, *diag.shape[-4:]).flatten(-4)]
+        scatter = self._idx_lazy(z.device, "hess_scatter", lambda: self._hessian_layout[3])
+        out = z.new_zeros(*batch, self.hessian_nnz)
+        return out.index_add(-1, scatter, torch.cat(pieces, dim=-1))
+
+    def _group_hessian(self, z, lam_group, gi):
+        """Merged cross block ``(..., 3, W, 3, W, n)`` and same-entry blocks ``(..., 4, 4, W, n)`` of a group."""
+        W = self.groups[gi].W
+        q, parts = self._quaternions(z, gi, 2)
+        pre, post = self._pre_post(q, W)
+        lx, ly, lz = lam_group.unsqueeze(-3).unbind(-1)
         u = (torch.zeros_like(lx), lx, ly, lz)
         u_pre = _qmul(_conj(pre), u)  # lam . (pre_k X) = u_pre_k . X
         g = _qmul(u_pre, _conj(post))  # lam . (pre_k X post_k) = g_k . X
@@ -492,16 +517,7 @@ class Integrability:
         z_batch, n = ga.shape[:-2], ga.shape[-1]
         y = merge(h.select(-5, 0), h.select(-5, 1), -4, (*z_batch, W, 1, 1, n))  # (..., 3, W_j, 2, W_i, n)
         full = merge(y.select(-3, 0), y.select(-3, 1), -2, (*z_batch, 1, 1, W, n))  # (..., 3, W, 3, W, n)
-
-        rows, _, _, _, _ = self._hessian_layout
-        nnz = len(rows)
-        cross_map = self._idx_lazy(z.device, "hess_cross", lambda: self._hessian_layout[3])
-        diag_map = self._idx_lazy(z.device, "hess_diag", lambda: self._hessian_layout[4])
-        out_batch = broadcast_shapes(full.shape[:-5], diag.shape[:-4])
-        out = full.new_zeros(*out_batch, nnz + 1)
-        out = out.index_add(-1, cross_map, full.expand(*out_batch, *full.shape[-5:]).flatten(-5))
-        out = out.index_add(-1, diag_map, diag.expand(*out_batch, *diag.shape[-4:]).flatten(-4))
-        return out[..., :nnz]
+        return full, diag
 
     def hessian_contraction(self, z, lam, *, check: bool = True) -> sp.csr_matrix:
         """Sparse symmetric ``sum_r lam_r Hess(G_r)(z)`` of one ``z``, shape ``(2 * n_edges, 2 * n_edges)``."""
@@ -511,7 +527,7 @@ class Integrability:
             raise ValueError(f"lam: hessian_contraction takes a single lam (3 * n_interior,), got {tuple(lam_t.shape)}")
         with torch.no_grad():
             data = self.hessian_contraction_values(zt, lam_t).cpu().numpy()
-        _, cols, indptr, _, _ = self._hessian_layout
+        _, cols, indptr, _ = self._hessian_layout
         return sp.csr_matrix((data, cols.copy(), indptr.copy()), shape=(self.n_variables, self.n_variables))
 
     # ------------------------------------------------------------------ validation

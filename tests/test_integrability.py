@@ -166,7 +166,11 @@ def test_ring_assignment():
     nxt = np.where(rings.mask, np.roll(rings.edges, -1, axis=1), -1)
     last = rings.valence - 1
     nxt[np.arange(len(last)), last] = rings.edges[:, 0]
-    assert np.array_equal(integ._edge_out.T, nxt)
+    assert sum(g.n for g in integ.groups) == len(rings.vertices) and len(integ.groups) > 1
+    for g in integ.groups:  # each valence group holds its vertices' full rings, unpadded
+        assert np.all(rings.valence[g.members] == g.W)
+        assert np.array_equal(g.edge_out.T, nxt[g.members, : g.W])
+        assert np.array_equal(g.edge_in.T, rings.edges[g.members, : g.W])
 
 
 # --------------------------------------------------------------------------- derivatives
