@@ -185,10 +185,8 @@ def kkt_newton(
             if factor is None:
                 break
             rtol = min(1e-3, max(viol, opt / scale) ** 2.0) if m else 0.0
-            # Warm start from the minimum-norm multipliers: MINRES would otherwise keep (and grow) the parts of
-            # lam along redundant constraint combinations, which J^T cannot see here but the next J can.
-            lam_start = projector.project(J, lam) if m else lam
-            dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam_start, stats=stats, rtol=rtol)
+            dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam, stats=stats, rtol=rtol,
+                                     anchor=projector.project(J, lam) if m else None)
             # l1 merit: penalty above the multipliers' size makes dx a descent direction.
             lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
             nu = max(nu, 1.1 * lam_size + 1e-8)
@@ -450,7 +448,8 @@ def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_t
     A failure with a modest ``rho`` often only means that ``rho J^T J`` does not yet outweigh negative
     curvature of ``H_L`` across nearly redundant constraint directions: a larger ``rho`` fixes that without
     biasing the step. Only if that is not enough is ``H_L`` shifted (inertia correction), starting from a
-    quarter of the last shift that worked (as interior point codes do). ``escalate = k > 0`` asks for a
+    third of the last shift that worked (as interior point codes do); while shifts are needed, ``rho`` is not
+    grown again. ``escalate = k > 0`` asks for a
     shift at least ``10^k`` times the last one (after a failed line search). Returns ``(factor, shift, rho)``;
     ``factor`` is None if nothing worked within ``max_tries`` shifts.
     """
@@ -468,26 +467,24 @@ def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_t
 
     if escalate:
         trial, growth = max(memory.current, 1e-4 * diag) * 10.0 ** escalate, 10.0
-    elif memory.shift == 0.0:
-        rho_factor = memory.rho_factor
+    else:
+        # No shift first (Ipopt's rule: the Newton step needs none near a solution, and a shift kept by
+        # habit would slow convergence to linear), and rho one growth step below what worked last time: a
+        # rho larger than needed costs accuracy (the finger: 17 instead of 10 iterations when kept at 1e4).
+        rho_factor = max(memory.rho_factor / rho_growth, 1.0)
         while True:
             done = attempt(rho_factor, 0.0)
             if done is not None:
-                memory.rho_factor = rho_factor
+                memory.rho_factor, memory.shift = rho_factor, 0.0
                 return done
-            if J is None or rho_factor >= max_rho_factor:
+            if J is None or rho_factor >= max_rho_factor or memory.shift > 0:
                 break
             rho_factor = min(rho_factor * rho_growth, max_rho_factor)
         memory.rho_factor = rho_factor
-        trial, growth = 1e-4 * diag, 10.0  # its size is not known yet: start small, grow fast
-    else:
-        trial, growth = memory.shift / 4.0, 8.0
-        if trial < 1e-7 * diag:
-            done = attempt(memory.rho_factor, 0.0)
-            if done is not None:
-                memory.shift = 0.0
-                return done
-            trial = 1e-7 * diag
+        if memory.shift > 0:
+            trial, growth = max(memory.shift / 3.0, 1e-7 * diag), 8.0
+        else:
+            trial, growth = 1e-4 * diag, 10.0  # its size is not known yet: start small, grow fast
     for _ in range(max_tries):
         done = attempt(memory.rho_factor, trial)
         if done is not None:
@@ -498,7 +495,7 @@ def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_t
     return None, trial, base * memory.rho_factor
 
 
-def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60):
+def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60, anchor=None):
     """Newton step on the KKT system from the factor of ``M = H_L + shift I + rho J^T J``.
 
     The first solve gives the stabilised step ``dx = -M^-1 (g - J^T lam + rho J^T c)``,
@@ -509,6 +506,13 @@ def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60):
     ``rtol`` (inexact Newton: loose far from the solution, tight near it). MINRES, not CG: with redundant
     constraints the Schur complement is singular and the linearised constraints slightly inconsistent, where
     MINRES converges to the least-squares solution and CG would diverge.
+
+    Along exactly redundant combinations (the null space of ``J^T``) the Schur system does not determine
+    ``lam`` at all, and MINRES on an inconsistent right-hand side adds to that part of ``lam`` a multiple of
+    the inconsistency that grows with the conditioning; carried from step to step it grows without bound (a
+    torus: to 1e2 where the multipliers are 1e-2), and although ``J^T`` cannot see it at ``x``, the next
+    ``J`` can. A Tikhonov term ``delta (lam - anchor)`` with ``delta`` far below every other eigenvalue
+    (``1e-10 / rho``) pins that part to ``anchor`` (the minimum-norm multipliers) without touching the rest.
     """
     if J.shape[0] == 0:
         return -factor.solve(g), np.zeros(0)
@@ -526,7 +530,10 @@ def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60):
         def count(_):
             counter[0] += 1
 
-        S = LinearOperator((m, m), matvec=lambda v: J @ factor.solve(J.T @ v), dtype=np.float64)
+        delta = 1e-10 / rho if anchor is not None else 0.0
+        if delta:
+            r_target = r_target + delta * anchor
+        S = LinearOperator((m, m), matvec=lambda v: J @ factor.solve(J.T @ v) + delta * v, dtype=np.float64)
         P = LinearOperator((m, m), matvec=lambda v: rho * v, dtype=np.float64)
         lam, _ = minres(S, r_target, x0=lam, rtol=rtol, maxiter=max_iter, M=P, callback=count)
         dx = factor.solve(J.T @ lam - base)
