@@ -33,6 +33,9 @@ def add_parsers(subparsers) -> None:
     )
     info.add_argument("mesh", metavar="MESH", type=Path, help=f"mesh file ({_FORMATS})")
     info.add_argument("--json", action="store_true", help="print the report as JSON")
+    info.add_argument("--degenerate-tol", type=float, default=None,
+                      help="zero-area tolerance relative to the coordinates' magnitude (default: 4 units in the "
+                           "last place of the file's precision; 0: only exactly collinear faces)")
 
     encode = add_command(
         subparsers, "encode", handle_encode, help="write the NRIC (edge lengths, dihedral angles) of a mesh",
@@ -60,14 +63,18 @@ def add_parsers(subparsers) -> None:
 
 # --------------------------------------------------------------------------- info
 def handle_info(args) -> int:
-    from nric.errors import MeshValidationError
-    from nric.io import load_mesh, validate_mesh
+    import numpy as np
 
-    V, F = load_mesh(args.mesh, validate=False)
-    report = {"file": str(args.mesh), "n_vertices": int(len(V)), "n_faces": int(len(F))}
+    from nric.errors import MeshValidationError
+    from nric.io import DEGENERATE_ULPS, mesh_quality, read_mesh, validate_mesh
+
+    V, F, dtype = read_mesh(args.mesh)
+    report = {"file": str(args.mesh), "n_vertices": int(len(V)), "n_faces": int(len(F)),
+              "coordinate_precision": np.dtype(dtype).name}
     problem = None
+    rtol = args.degenerate_tol if args.degenerate_tol is not None else DEGENERATE_ULPS * float(np.finfo(dtype).eps)
     try:
-        topo = validate_mesh(V, F, name=str(args.mesh))
+        topo = validate_mesh(V, F, name=str(args.mesh), degenerate_rtol=rtol, warn_slivers=False)
     except MeshValidationError as exc:
         problem = exc
         report.update(valid=False, problem=str(exc))
@@ -75,6 +82,7 @@ def handle_info(args) -> int:
         report["valid"] = True
         report.update(topo.summary())
         report.update(_geometry(V, topo))
+        report.update(mesh_quality(V, F))
     print(json.dumps(report, indent=2) if args.json else _format_report(report))
     if problem is not None:
         raise problem
@@ -120,6 +128,9 @@ def _format_report(r: dict) -> str:
             ("edge length", f"mean {r['mean_edge_length']:.6g}, min {r['min_edge_length']:.6g}, "
                             f"max {r['max_edge_length']:.6g}"),
             ("surface area", f"{r['surface_area']:.6g}"),
+            ("slivers", f"{r['n_slivers']} faces with aspect ratio above 1000 (worst {r['worst_aspect_ratio']:.3g} "
+                        f"at face {r['worst_face']})"),
+            ("coordinates", r["coordinate_precision"]),
         ]
     width = max(len(label) for label, _ in rows)
     return "\n".join(f"{label:<{width}}  {value}" for label, value in rows)

@@ -48,11 +48,23 @@ def add_parsers(subparsers) -> None:
                         "augmented-lagrangian (the reference implementation's solver; 'al' for short)")
     p.add_argument("--start", choices=("linear", "half", "least-squares"), default="linear",
                    help="initial path for the geodesic solver (default: linear NRIC blend)")
-    p.add_argument("--bending-weight", type=float, default=1e-3, help="weight of the bending energy (1e-3)")
+    weight = p.add_mutually_exclusive_group()
+    weight.add_argument("--bending-weight", type=float, default=None,
+                        help="weight of the bending energy (default: the paper's 1e-3 for meshes of about unit "
+                             "size, bounding-box diagonal 0.25 to 8; scaled with the squared size otherwise, so "
+                             "units do not change the result)")
+    weight.add_argument("--bending-ratio", type=float, default=None,
+                        help="the bending weight in scale-free form: bending weight / mean edge length^2 "
+                             "(about 0.01 to 1 for the paper's examples)")
     p.add_argument("--mu", type=float, default=1.0, help="membrane shear modulus mu (1)")
     p.add_argument("--lambda", dest="lam", type=float, default=1.0, help="membrane bulk modulus lambda (1)")
     p.add_argument("--tol", type=float, default=None, help="optimality tolerance, relative to the start")
     p.add_argument("--max-iter", type=int, default=None, help="iteration limit of the solver")
+    p.add_argument("--max-time", type=float, default=None, help="wall-clock limit of the solver in seconds")
+    p.add_argument("--degenerate-tol", type=float, default=None,
+                   help="refuse faces whose smallest height is at most this times the magnitude of their "
+                        "coordinates (default: 4 units in the last place of the file's precision; 0: only "
+                        "exactly collinear faces)")
     p.add_argument("--format", choices=("ply", "obj"), default="ply", help="frame file format (ply)")
     p.add_argument("--report", type=Path, default=None, help="report file (default DIR/report.json)")
     p.add_argument("--force", action="store_true", help="replace a non-empty output folder")
@@ -103,10 +115,14 @@ def _check_output_folder(out: Path, inputs, force: bool) -> None:
 def handle_interpolate(args) -> int:
     if not 1 <= args.steps <= 10000:
         raise UserError(f"--steps must be between 1 and 10000, got {args.steps}")
-    finite = all(math.isfinite(v) for v in (args.bending_weight, args.mu, args.lam))
-    if not finite or args.bending_weight < 0 or args.mu <= 0 or args.lam < 0:
-        raise UserError(f"need finite --bending-weight >= 0, --mu > 0, --lambda >= 0; got {args.bending_weight}, "
-                        f"{args.mu}, {args.lam}")
+    for flag, value in (("--bending-weight", args.bending_weight), ("--bending-ratio", args.bending_ratio),
+                        ("--degenerate-tol", args.degenerate_tol)):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise UserError(f"{flag} must be a finite number >= 0, got {value}")
+    if not (math.isfinite(args.mu) and math.isfinite(args.lam)) or args.mu <= 0 or args.lam < 0:
+        raise UserError(f"need finite --mu > 0 and --lambda >= 0; got {args.mu}, {args.lam}")
+    if args.max_time is not None and not (math.isfinite(args.max_time) and args.max_time > 0):
+        raise UserError(f"--max-time must be a positive number of seconds, got {args.max_time}")
     if args.tol is not None and not (math.isfinite(args.tol) and args.tol > 0):
         raise UserError(f"--tol must be a positive number, got {args.tol}")
     if args.max_iter is not None and args.max_iter < 1:
@@ -120,8 +136,8 @@ def handle_interpolate(args) -> int:
     from nric.io import atomic_write, check_output_path, load_mesh, save_mesh
     from nric.topology import check_same_connectivity
 
-    A, F_a = load_mesh(args.mesh_a)
-    B, F_b = load_mesh(args.mesh_b)
+    A, F_a = load_mesh(args.mesh_a, degenerate_rtol=args.degenerate_tol)
+    B, F_b = load_mesh(args.mesh_b, degenerate_rtol=args.degenerate_tol)
     check_same_connectivity(F_a, F_b, len(A), len(B), names=(str(args.mesh_a), str(args.mesh_b)))
     if args.report is not None:
         args.report.parent.mkdir(parents=True, exist_ok=True)
@@ -134,8 +150,9 @@ def handle_interpolate(args) -> int:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             result = interpolate(A, B, F_a, args.steps, method=args.method, solver=solver, start=args.start,
-                                 bending_weight=args.bending_weight, mu=args.mu, lam=args.lam, tol=args.tol,
-                                 max_iter=args.max_iter, progress=progress)
+                                 bending_weight=args.bending_weight, bending_ratio=args.bending_ratio, mu=args.mu,
+                                 lam=args.lam, tol=args.tol, max_iter=args.max_iter, max_time=args.max_time,
+                                 progress=progress)
     finally:
         progress.close()
     for w in caught:  # the failure is reported below; other warnings go to the log

@@ -8,7 +8,9 @@ torch, trimesh and polyscope are imported inside the handlers, which keeps ``nri
 
 Exit codes: 0 success; 1 the command ran but a solver reported ``success=False`` (its result is written);
 2 a user error (missing file, invalid mesh, mismatched meshes, bad arguments), reported as one line
-``nric: error: ...`` on stderr without a traceback (``-v`` logs the traceback at debug level).
+``nric: error: ...`` on stderr without a traceback (``-vv`` logs the traceback at debug level); 3 an internal
+error (a bug), also one line. Library warnings (slivers, extreme bending ratios) are logged as
+``nric: warning: ...`` lines.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import importlib
 import logging
 import os
 import sys
+import warnings
 
 __all__ = [
     "COMMAND_MODULES",
@@ -189,9 +192,13 @@ def _logging_to_stderr(verbosity: int, prog: str):
     previous_level = logger.level
     logger.addHandler(handler)
     logger.setLevel(level)
+    previous_show = warnings.showwarning
+    # Warnings of the library (slivers, regimes) as one log line each, not Python's file:line display.
+    warnings.showwarning = lambda message, category, *_, **__: logging.getLogger("nric.cli").warning("%s", message)
     try:
         yield
     finally:
+        warnings.showwarning = previous_show
         logger.removeHandler(handler)
         logger.setLevel(previous_level)
 
@@ -218,9 +225,12 @@ def run(parser: argparse.ArgumentParser, argv=None) -> int:
                 os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
             return 141
         except Exception as exc:
-            if not is_user_error(exc):
-                raise
             log.debug("traceback of the error below", exc_info=True)
+            if not is_user_error(exc):
+                # A bug, not the user's mistake: still one line (the traceback is there with -vv).
+                print(f"{prog}: error: internal error {type(exc).__name__}: {one_line(exc)} (a bug in nric; "
+                      "run with -vv for the traceback and please report it)", file=sys.stderr)
+                return 3
             print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
             return 2
     return 0 if code is None else int(code)

@@ -225,13 +225,15 @@ def interpolate(
     method: str = "geodesic",
     solver: str = "kkt",
     start: str = "linear",
-    bending_weight: float = 1e-3,
+    bending_weight: float | None = None,
     mu: float = 1.0,
     lam: float = 1.0,
     tol: float | None = None,
     max_iter: int | None = None,
     spd_backend: str = "auto",
     progress=None,
+    bending_ratio: float | None = None,
+    max_time: float | None = None,
 ) -> InterpolationResult:
     """Interpolate mesh A to mesh B (same faces ``F``) by ``n_steps`` segments.
 
@@ -251,9 +253,17 @@ def interpolate(
         squares (for ``"nodal"`` too: a start that keeps large rotations intact).
     bending_weight, mu, lam : float
         Energy parameters (Sassen et al. 2020, Sec. 5): ``W = W_mem(mu, lam) + bending_weight * W_bend``.
+        Default bending weight: the paper's 1e-3 for meshes of about unit size, scaled with the squared size
+        otherwise, so units do not change the result (:mod:`nric.regime`).
+    bending_ratio : float, optional
+        The bending weight in scale-free form, ``bending_weight / mean_edge_length(A)^2`` (instead of
+        ``bending_weight``). The ratio used is reported either way; outside ``[1e-9, 10]`` a warning says
+        that membrane or bending dominates.
     tol : float, optional
-        Optimality tolerance (relative to the start gradient); constraint tolerance is ``1e-11``.
+        Optimality tolerance (relative to the problem's gradient scale); constraint tolerance is ``1e-11``.
     max_iter : int, optional
+    max_time : float, optional
+        Wall-clock limit of the solver in seconds (it then stops with ``success=False``).
     spd_backend : {"auto", "cvxopt", "cholespy", "superlu"}
         Sparse Cholesky used by the solvers (see :class:`nric.linalg.SPDSolver`).
     progress : callable(dict), optional
@@ -273,8 +283,10 @@ def interpolate(
     if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
         raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
     n_steps = int(n_steps)
-    if not all(np.isfinite([bending_weight, mu, lam])) or bending_weight < 0 or mu <= 0 or lam < 0:
-        raise ValueError(f"need finite bending_weight >= 0, mu > 0, lam >= 0; got {bending_weight}, {mu}, {lam}")
+    if not all(np.isfinite([mu, lam])) or mu <= 0 or lam < 0:
+        raise ValueError(f"need finite mu > 0, lam >= 0; got {mu}, {lam}")
+    if max_time is not None and not (np.isfinite(max_time) and max_time > 0):
+        raise ValueError(f"max_time must be a positive number of seconds, got {max_time!r}")
     if tol is not None and not (np.isfinite(tol) and tol > 0):
         raise ValueError(f"tol must be a positive number, got {tol!r}")
     if max_iter is not None and (isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1):
@@ -285,8 +297,19 @@ def interpolate(
         warnings.warn(f"interpolate: solver={solver!r} applies to method='geodesic' only; method={method!r} "
                       "uses Newton's method", UserWarning, stacklevel=2)
     A, B, topo = _validate_pair(A, B, F)
-    settings = {"start": start, "bending_weight": bending_weight, "mu": mu, "lambda": lam, "tol": tol,
-                "max_iter": max_iter}
+    from .regime import VALIDATED_BENDING_RATIOS, bending_ratio as ratio_of, resolve_bending_weight
+
+    bending_weight, weight_source = resolve_bending_weight(A, B, topo.edges, bending_weight, bending_ratio)
+    ratio = ratio_of(bending_weight, A, topo.edges)
+    lo, hi = VALIDATED_BENDING_RATIOS
+    if bending_weight > 0 and not lo <= ratio <= hi:
+        regime = ("membrane-dominated: the dihedral angles are fixed by integrability alone" if ratio < lo else
+                  "bending-dominated: the inner shapes may collapse triangles to lower the bending energy")
+        warnings.warn(f"interpolate: bending ratio {ratio:.3g} (bending_weight {bending_weight:.3g} / mean edge "
+                      f"length^2) is outside [{lo:g}, {hi:g}], {regime}", UserWarning, stacklevel=2)
+    settings = {"start": start, "bending_weight": bending_weight, "bending_weight_source": weight_source,
+                "bending_ratio": ratio, "mu": mu, "lambda": lam, "tol": tol, "max_iter": max_iter,
+                "max_time": max_time}
     energy = ShellEnergy(topo, bending_weight=bending_weight, mu=mu, lam=lam)
     zA, zB = to_nric(A, topo), to_nric(B, topo)
     callback = None if progress is None else (lambda it, x, info: progress(info))
@@ -316,7 +339,11 @@ def interpolate(
             x = x0
             success, message, iters, nfac = True, "no inner shapes (n_steps = 1)", 0, 0
         else:
-            sres = _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback)
+            # On annuli and tori the NRIC path is only the start of the refinement in positions below: a
+            # looser tolerance there is enough (the refinement decides the accuracy).
+            start_only = not topo.simply_connected
+            sres = _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time,
+                               start_only=start_only)
             x = sres.x
             success, message = sres.success, sres.message
             iters, nfac = sres.stats.n_iterations, sres.stats.n_factorizations
@@ -339,12 +366,13 @@ def interpolate(
                           f"{topo.genus}, {topo.n_boundary_loops} boundary loops); the NRIC geodesic is refined "
                           "in vertex positions", UserWarning, stacklevel=2)
             start_frames, _ = _reconstruct_path(Z, topo, A, B, force_lsq=True)
+            left = None if max_time is None else max(max_time - (time.perf_counter() - t_setup), 1.0)
             frames_raw, sres2 = solve_nodal_geodesic(topo, A, B, n_steps, bending_weight=bending_weight, mu=mu,
                                                      lam=lam, tol=tol, max_iter=max_iter, spd_backend=spd_backend,
-                                                     callback=callback, start=start_frames)
+                                                     callback=callback, start=start_frames, max_time=left)
             frames, rec_ok = place_frames(frames_raw, A, B, topo), True
             Z_report = to_nric(frames, topo)
-            success = success and sres2.success
+            success = sres2.success  # the refinement is the answer; the NRIC phase only started it
             message = f"NRIC: {message}; refined in positions (not simply connected): {sres2.message}"
             iters += sres2.stats.n_iterations
             nfac += sres2.stats.n_factorizations
@@ -366,7 +394,7 @@ def interpolate(
         t_setup = time.perf_counter()
         frames_raw, sres = solve_nodal_geodesic(topo, A, B, n_steps, bending_weight=bending_weight, mu=mu,
                                                 lam=lam, tol=tol, max_iter=max_iter, spd_backend=spd_backend,
-                                                callback=callback, start=start_positions)
+                                                callback=callback, start=start_positions, max_time=max_time)
         t_opt = time.perf_counter()
         frames = place_frames(frames_raw, A, B, topo)
         t_rec = time.perf_counter()
@@ -416,11 +444,13 @@ def interpolate(
     )
 
 
-def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback):
+def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time=None, start_only=False):
     from .optim import augmented_lagrangian, kkt_newton
 
     run, iteration_limit = ((kkt_newton, "max_iter") if solver == "kkt" else (augmented_lagrangian, "max_outer"))
-    kwargs = {}
+    kwargs = {"max_time": max_time}
+    if start_only:
+        kwargs.update(tol_constraint=1e-8, tol_optimality=1e-5)
     if tol is not None:
         kwargs["tol_optimality"] = tol
     if max_iter is not None:

@@ -47,6 +47,7 @@ __all__ = [
     "MESH_FORMATS",
     "load_mesh",
     "load_meshes",
+    "read_mesh",
     "validate_mesh",
     "mesh_quality",
     "face_shape",
@@ -104,6 +105,15 @@ def load_mesh(path, *, name: str | None = None, validate: bool = True, degenerat
         rtol = degenerate_rtol if degenerate_rtol is not None else _default_degenerate_rtol(source_dtype)
         validate_mesh(V, F, name=str(path) if name is None else name, degenerate_rtol=rtol)
     return V, F
+
+
+def read_mesh(path, name: str | None = None):
+    """``(V, F, coordinate_dtype)`` of a mesh file with parse-level checks only (no validation).
+
+    ``coordinate_dtype`` is the precision the file stores coordinates in (``float32`` for PLY ``float``);
+    ``V`` is always float64 (widened exactly). Use it to validate with the file's own rounding level.
+    """
+    return _read(path, name)
 
 
 def _read(path, name):

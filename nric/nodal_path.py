@@ -86,7 +86,7 @@ class NodalPathProblem(PathProblem):
 
 
 def solve_nodal_geodesic(topo: Topology, A, B, n_steps: int, *, bending_weight=1e-3, mu=1.0, lam=1.0,
-                         tol=None, max_iter=None, spd_backend="auto", callback=None, start=None):
+                         tol=None, max_iter=None, spd_backend="auto", callback=None, start=None, max_time=None):
     """Nodal geodesic by Newton's method; returns ``(positions (K + 1, n, 3), SolverResult)``.
 
     ``start`` (``(K + 1, n, 3)``, optional) is the initial path; default: the linear blend of positions.
@@ -101,7 +101,7 @@ def solve_nodal_geodesic(topo: Topology, A, B, n_steps: int, *, bending_weight=1
         t = (np.arange(K + 1) / K)[:, None, None]
         start = (1 - t) * problem.A_gauged + t * problem.B_gauged
     inner = np.stack([problem.gauged(S) for S in np.asarray(start)[1:-1]]) if K > 1 else np.zeros((0,))
-    kwargs = {}
+    kwargs = {"max_time": max_time}
     if tol is not None:
         kwargs["tol_optimality"] = tol
     if max_iter is not None:

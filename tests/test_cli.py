@@ -281,8 +281,13 @@ def test_internal_errors_are_not_disguised_as_user_errors(capsys, monkeypatch):
     module.add_parsers = lambda sub: cli.add_command(sub, "broken", broken, help="raise")
     monkeypatch.setitem(sys.modules, "nric_cli.commands_broken", module)
     monkeypatch.setattr(cli, "COMMAND_MODULES", ("commands_broken",))
-    with pytest.raises(RuntimeError, match="a bug"):
-        cli.main(["broken"])
+    # One line, its own exit code 3, and the traceback with -vv; never a bare traceback.
+    assert cli.main(["broken"]) == 3
+    err = capsys.readouterr().err
+    assert err.startswith("nric: error: internal error RuntimeError: a bug") and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert cli.main(["-vv", "broken"]) == 3
+    assert "Traceback" in capsys.readouterr().err
 
 
 def test_is_user_error_classification():

@@ -88,8 +88,8 @@ def test_failed_run_leaves_nothing(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(nric.geodesic, "interpolate", boom)
     out = tmp_path / "never"
-    with pytest.raises(RuntimeError):
-        run(capsys, "interpolate", PLATE_A, PLATE_B, "--steps", 2, "--out", out)
+    code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "--steps", 2, "--out", out)
+    assert code == 3 and "internal error RuntimeError: solver exploded" in err
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
 
