@@ -36,9 +36,14 @@ def _indices(topo: Topology, device) -> dict:
         ie = topo.interior_edges
         t = lambda a: torch.tensor(np.asarray(a), dtype=torch.long, device=device)  # noqa: E731
         hinge = np.stack([topo.edges[ie, 0], topo.edges[ie, 1], topo.edge_opposite[ie, 0], topo.edge_opposite[ie, 1]])
+        # Position of every edge's dihedral in [atan2 values of the interior edges, 0]: boundary edges read
+        # the trailing zero, so the dihedrals are assembled out of place (vmap- and autograd-friendly).
+        slot = np.full(topo.n_edges, len(ie), np.int64)
+        slot[ie] = np.arange(len(ie))
         cache[key] = {
             "edge_ends": t(topo.edges.T.reshape(-1)),  # [all i, all j]
             "interior": t(ie),
+            "dihedral_slot": t(slot),
             "hinge": t(hinge.reshape(-1)),  # [i, j, k, l] blocks of n_interior each
             # scatter targets of the backward: j, i for lengths, then i, j, k, l for dihedrals
             "scatter": t(np.concatenate([topo.edges[:, 1], topo.edges[:, 0], hinge.reshape(-1)])),
@@ -131,13 +136,17 @@ def _forward(V: torch.Tensor, topo: Topology) -> torch.Tensor:
     lengths = torch.sqrt(_dot(d_all, d_all))
     _, _, _, _, d, Nk, Nl = _hinges(V, idx)
     sin_part = _dot(_cross(Nk, Nl), d) / torch.sqrt(_dot(d, d))
-    dihedrals = V.new_zeros(lengths.shape)
-    dihedrals[..., idx["interior"]] = torch.atan2(sin_part, _dot(Nk, Nl))
+    angles = torch.atan2(sin_part, _dot(Nk, Nl))
+    padded = torch.cat([angles, torch.zeros_like(angles[..., :1])], dim=-1)
+    dihedrals = padded.index_select(-1, idx["dihedral_slot"])
     return torch.cat([lengths, dihedrals], dim=-1)
 
 
 class _NRICMap(torch.autograd.Function):
-    """``V -> z`` with a closed-form backward built from differentiable ops (so double backward works)."""
+    """``V -> z`` with closed-form backward and jvp built from differentiable ops (double backward works;
+    ``generate_vmap_rule`` plus ``jvp`` let ``torch.func`` transforms run through it)."""
+
+    generate_vmap_rule = True
 
     @staticmethod
     def forward(V, topo):
@@ -147,6 +156,7 @@ class _NRICMap(torch.autograd.Function):
     def setup_context(ctx, inputs, output):
         V, topo = inputs
         ctx.save_for_backward(V)
+        ctx.save_for_forward(V)
         ctx.topo = topo
 
     @staticmethod
@@ -154,6 +164,11 @@ class _NRICMap(torch.autograd.Function):
         (V,) = ctx.saved_tensors
         topo = ctx.topo
         return _vjp(V, grad_z, topo), None
+
+    @staticmethod
+    def jvp(ctx, V_dot, _topo_dot):
+        (V,) = ctx.saved_tensors
+        return _jvp(V, V_dot, ctx.topo)
 
 
 def _vjp(V: torch.Tensor, grad_z: torch.Tensor, topo: Topology) -> torch.Tensor:
@@ -167,6 +182,18 @@ def _vjp(V: torch.Tensor, grad_z: torch.Tensor, topo: Topology) -> torch.Tensor:
         contrib = torch.cat([w_len * dl[c], -w_len * dl[c]] + [w_th * gv[c] for gv in g], dim=-1)
         out.append(V.new_zeros(V.shape[:-1]).index_add(-1, idx["scatter"], contrib))
     return torch.stack(out, dim=-1)
+
+
+def _jvp(V: torch.Tensor, V_dot: torch.Tensor, topo: Topology) -> torch.Tensor:
+    """``dz/dV . V_dot`` from the same closed-form gradients as :func:`_vjp`."""
+    idx = _indices(topo, V.device)
+    dl, g = _nric_gradients_soa(V, topo)
+    di, dj = _gather(V_dot, idx["edge_ends"], 2)
+    len_dot = _dot(dl, _sub(dj, di))
+    hinge_dot = _gather(V_dot, idx["hinge"], 4)
+    angle_dot = sum(_dot(gv, vd) for gv, vd in zip(g, hinge_dot))
+    padded = torch.cat([angle_dot, torch.zeros_like(angle_dot[..., :1])], dim=-1)
+    return torch.cat([len_dot, padded.index_select(-1, idx["dihedral_slot"])], dim=-1)
 
 
 # --------------------------------------------------------------------------- public API

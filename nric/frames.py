@@ -116,7 +116,9 @@ def face_corner_angles(lengths: torch.Tensor, topo: Topology, *, nan_to_zero: bo
     lengths : (..., n_edges) float tensor
     topo : Topology
     nan_to_zero : bool
-        Replace the NaN of invalid triangles by 0 (what the direct reconstruction does).
+        Replace the NaN of invalid triangles by 0 (what the direct reconstruction does), with zero derivatives
+        there: such faces are evaluated on an equilateral stand-in and then zeroed, so no NaN reaches the
+        backward pass either (decided on device, no host synchronisation).
 
     Returns
     -------
@@ -125,11 +127,15 @@ def face_corner_angles(lengths: torch.Tensor, topo: Topology, *, nan_to_zero: bo
     """
     fe = _index_tensor(topo, "face_edges", lengths.device)
     face_lengths = lengths[..., fe]  # (..., n_faces, 3)
-    cols = [corner_angle(*(face_lengths[..., k] for k in _corner_sides(m))) for m in range(3)]
-    out = torch.stack(cols, dim=-1)
-    if nan_to_zero:
-        out = torch.nan_to_num(out, nan=0.0)
-    return out
+
+    def angles(x):
+        return torch.stack([corner_angle(*(x[..., k] for k in _corner_sides(m))) for m in range(3)], dim=-1)
+
+    if not nan_to_zero:
+        return angles(face_lengths)
+    invalid = torch.isnan(angles(face_lengths.detach())).any(-1, keepdim=True)
+    safe = torch.where(invalid, torch.ones_like(face_lengths), face_lengths)
+    return torch.where(invalid, torch.zeros_like(face_lengths), angles(safe))
 
 
 def corner_angle_derivatives(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor):
@@ -374,6 +380,11 @@ def _transition_vjp(z, grad_q, tab, nan_to_zero):
     out = torch.zeros_like(z)
     flat_cols = cols.reshape(-1)
     return out.index_add(-1, flat_cols, grad_u.reshape(*grad_u.shape[:-2], -1))
+
+
+def _transition_quaternion(z: torch.Tensor, tables: dict, nan_to_zero: bool) -> torch.Tensor:
+    """:func:`edge_transition_quaternion` on prebuilt tables (no validation: for callers that cache them)."""
+    return _EdgeTransitionQuaternion.apply(z, tables, bool(nan_to_zero))
 
 
 def edge_transition_quaternion(z: torch.Tensor, topo: Topology, edges=None, *, nan_to_zero: bool = False):

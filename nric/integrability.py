@@ -178,7 +178,7 @@ class Integrability:
     def _quaternions(self, z: torch.Tensor, order: int):
         """Ring quaternions (identity at padding) and their derivative pieces, each ``(..., W, n_interior)``."""
         idx = self._idx(z.device)
-        pad = z.new_tensor([0.0, 1.0]).expand(*z.shape[:-1], 2)
+        pad = torch.stack([z.new_zeros(()), z.new_ones(())]).expand(*z.shape[:-1], 2)  # on z's device, no copy
         # index_select is several times faster than advanced indexing for large index arrays.
         ring = torch.cat([z, pad], dim=-1).index_select(-1, idx["gather_flat"])
         ring = ring.unflatten(-1, self._gather.shape)  # (..., 4, W, n)
@@ -574,6 +574,14 @@ class _IntegrabilityValues(torch.autograd.Function):
 
 
 # --------------------------------------------------------------------------- free functions
+def _topology_index(topo: Topology, name: str, device) -> torch.Tensor:
+    """``getattr(topo, name)`` as an int64 tensor on ``device``, built once per topology and device."""
+    key = ("integrability_index", name, str(device))
+    if key not in topo._cache:
+        topo._cache[key] = torch.tensor(np.array(getattr(topo, name)), dtype=torch.long, device=device)
+    return topo._cache[key]
+
+
 def _operator(topo: Topology) -> Integrability:
     cache = topo._cache
     if "integrability" not in cache:
@@ -619,7 +627,7 @@ def triangle_inequality_margins(z, topo: Topology):
     zt = torch.as_tensor(np.asarray(z)) if is_numpy else z
     if zt.ndim < 1 or zt.shape[-1] != 2 * topo.n_edges:
         raise ValueError(f"z: expected shape (..., 2 * n_edges = {2 * topo.n_edges}), got {tuple(zt.shape)}")
-    face_edges = torch.tensor(np.array(topo.face_edges), device=zt.device)
+    face_edges = _topology_index(topo, "face_edges", zt.device)
     sides = zt[..., face_edges]  # (..., n_faces, 3)
     margins = triangle_inequality_margin(sides[..., 0], sides[..., 1], sides[..., 2])
     return margins.numpy() if is_numpy else margins
@@ -658,7 +666,7 @@ def check_admissible(z, topo: Topology, name: str = "z") -> None:
             f"{name}: edge lengths must be positive and finite, got {float(lengths[item, e])!r} at edge {e} "
             f"({i}, {j}){at}; {int(bad.sum())} such lengths"
         )
-    interior = torch.tensor(np.array(topo.interior_edges), device=zt.device)
+    interior = _topology_index(topo, "interior_edges", zt.device)
     angles = zt[:, n_edges:][:, interior]
     bad = ~torch.isfinite(angles)
     if bool(bad.any()):

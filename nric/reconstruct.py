@@ -38,7 +38,7 @@ import torch
 
 from .coords import nric_jacobian, nric_map
 from .errors import ConvergenceWarning
-from .frames import edge_transition_quaternion, face_corner_angles, frames_of_faces
+from .frames import _index_tensor, _transition_quaternion, _transition_tables, face_corner_angles, frames_of_faces
 from .linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_order
 from .quaternion import quat_to_matrix
 from .topology import DualTree, Topology
@@ -162,6 +162,7 @@ class _FramePlan:
     place_from: torch.Tensor  # (n_placements,) the placed vertex it hangs from (local node L + 2)
     place_edge: torch.Tensor  # (n_placements,) edge joining them (local edge L + 1)
     place_slices: list  # per level after the seeds: slice of placements
+    transition: dict | None  # transition-rotation tables of the step edges (nric.frames), None without steps
 
 
 def _frame_plan(topo: Topology, seed_faces, device) -> _FramePlan:
@@ -208,6 +209,7 @@ def _frame_plan(topo: Topology, seed_faces, device) -> _FramePlan:
         place_from=t(place_from),
         place_edge=t(place_edge),
         place_slices=place_slices,
+        transition=_transition_tables(topo, via, device) if len(via) else None,
     )
     topo._cache[key] = plan
     return plan
@@ -215,7 +217,9 @@ def _frame_plan(topo: Topology, seed_faces, device) -> _FramePlan:
 
 def canonical_seed_frame(dtype=torch.float64, device=None) -> torch.Tensor:
     """``(3, 3)`` frame of the canonical seed placement: ``t = +x``, ``b = +y``, ``n = -z`` (left-handed)."""
-    return torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=dtype, device=device))
+    frame = torch.eye(3, dtype=dtype, device=device)
+    frame[2, 2] = -1.0  # a fill on the device, not a host-to-device copy
+    return frame
 
 
 def reconstruct_frames(z, topo: Topology, *, seed_face=None, seed_frame=None, seed_position=None,
@@ -292,12 +296,12 @@ def reconstruct_frames(z, topo: Topology, *, seed_face=None, seed_frame=None, se
     E = topo.n_edges
     lengths = z[..., :E]
     corner_angles = face_corner_angles(lengths, topo, nan_to_zero=True)  # (..., n_faces, 3)
-    fe = torch.tensor(np.array(topo.face_edges), device=device)
+    fe = _index_tensor(topo, "face_edges", device)
     batch = broadcast_shapes(z.shape[:-1], seed_frame.shape[:-3], seed_position.shape[:-2])
 
     # Frames, level by level: F_child = F_parent R_e (parent is face 0 of e) or F_parent R_e^T.
     if len(plan.step_edges):
-        q = edge_transition_quaternion(z, topo, plan.step_edges, nan_to_zero=True)
+        q = _transition_quaternion(z, plan.transition, nan_to_zero=True)
         R = quat_to_matrix(q)
         R = torch.where(plan.step_forward[:, None, None], R, R.transpose(-1, -2))
     level_frames = [seed_frame.expand(*batch, n_comp, 3, 3)]

@@ -378,13 +378,12 @@ class NRICEnergy:
             ev = self._evaluate(z_ref, z_def, order=order, blocks=blocks, cache=True)
             if check:
                 self._raise_if_inadmissible(ev.value, z_ref, z_def)
-            bad = ~torch.isfinite(ev.value)
-            grad_ref, grad_def, hess = ev.grad_ref, ev.grad_def, ev.hessian
-            if bool(bad.any()):
-                nan = float("nan")
-                grad_ref = grad_ref.masked_fill(bad[..., None], nan)
-                grad_def = grad_def.masked_fill(bad[..., None], nan)
-                hess = {k: v.masked_fill(bad[..., None], nan) for k, v in hess.items()}
+            # Masked unconditionally: deciding on the host whether any entry is bad would synchronise.
+            bad = ~torch.isfinite(ev.value)[..., None]
+            nan = float("nan")
+            grad_ref = ev.grad_ref.masked_fill(bad, nan)
+            grad_def = ev.grad_def.masked_fill(bad, nan)
+            hess = {k: v.masked_fill(bad, nan) for k, v in ev.hessian.items()}
             hessian = None
             if order == 2:
                 hessian = {k: (*self.hessian_pattern(k), hess[k]) for k in blocks}
