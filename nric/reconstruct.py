@@ -215,6 +215,19 @@ def _frame_plan(topo: Topology, seed_faces, device) -> _FramePlan:
     return plan
 
 
+def _put_rows(X: torch.Tensor, rows: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """``X[..., rows, :] = values``: in place (cheap, autograd records it), or out of place inside ``torch.func``
+    transforms, where ``values`` may carry a batch dimension that ``X`` has not (vmap)."""
+    try:
+        wrapped = torch._C._functorch.is_functorch_wrapped_tensor(values)
+    except AttributeError:  # pragma: no cover - older torch
+        wrapped = False
+    if wrapped:
+        return X.index_copy(-2, rows, values)
+    X[..., rows, :] = values
+    return X
+
+
 def canonical_seed_frame(dtype=torch.float64, device=None) -> torch.Tensor:
     """``(3, 3)`` frame of the canonical seed placement: ``t = +x``, ``b = +y``, ``n = -z`` (left-handed)."""
     frame = torch.eye(3, dtype=dtype, device=device)
@@ -320,9 +333,9 @@ def reconstruct_frames(z, topo: Topology, *, seed_face=None, seed_frame=None, se
     x0 = p + (Fs @ xi0.expand(*batch, n_comp, 3)[..., None])[..., 0]
     x1 = p + (Fs @ xi1.expand(*batch, n_comp, 3)[..., None])[..., 0]
     X = torch.zeros(*batch, topo.n_vertices, 3, dtype=dtype, device=device)
-    X[..., plan.seed_vertices[:, 0], :] = x0
-    X[..., plan.seed_vertices[:, 1], :] = x1
-    X[..., plan.seed_vertices[:, 2], :] = p
+    X = _put_rows(X, plan.seed_vertices[:, 0], x0)
+    X = _put_rows(X, plan.seed_vertices[:, 1], x1)
+    X = _put_rows(X, plan.seed_vertices[:, 2], p)
 
     if step_frames is None or len(plan.place_step) == 0:
         return X
@@ -340,7 +353,7 @@ def reconstruct_frames(z, topo: Topology, *, seed_face=None, seed_frame=None, se
     offsets = lengths[..., plan.place_edge, None] * (placing_frames @ d_local[..., None])[..., 0]
     for s in plan.place_slices:  # loop over BFS levels: a vertex hangs from one placed at an earlier level
         if s.stop > s.start:
-            X[..., plan.place_vertex[s], :] = X[..., plan.place_from[s], :] + offsets[..., s, :]
+            X = _put_rows(X, plan.place_vertex[s], X[..., plan.place_from[s], :] + offsets[..., s, :])
     return X
 
 

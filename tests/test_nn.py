@@ -1,14 +1,19 @@
-"""The torch modules: NRIC as parameters, differentiable reconstruction and energies, geodesic solve."""
+"""The torch modules of nric.nn: map, energy, integrability, learnable shapes and paths (decoder, geodesic and the
+admissible parametrisation have their own test files)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
-from conftest import load_shared, procedural_meshes
+from conftest import bbox_diagonal, load_shared, procedural_meshes
+from torch.func import functional_call
 
+from nric import shapes
+from nric.errors import InadmissibleNRICError
 from nric.geodesic import interpolate
-from nric.nn import DiscreteGeodesic, NRICMap, NRICShape, ShellEnergyModule
+from nric.nn import DiscreteGeodesic, IntegrabilityModule, NRICMap, NRICShape, ShellEnergyModule
+from nric.topology import Topology
 
 
 @pytest.fixture(scope="module")
@@ -18,32 +23,120 @@ def plate():
     return A, B, F
 
 
-def test_shape_round_trip_and_gradients():
-    V, F = procedural_meshes()["octahedron"]
-    shape = NRICShape(V, F)
-    assert torch.allclose(shape().detach(), torch.from_numpy(V), atol=1e-12)
-    assert shape.integrability().abs().max() <= 1e-12
-    # forward is differentiable in the NRIC parameters; check against finite differences.
-    z0 = shape.z.detach().clone()
-    torch.autograd.gradcheck(lambda z: _reconstruct(shape, z), (z0.clone().requires_grad_(),))
+def _small_pair(seed: int = 0):
+    """A rolled, noisy 3 x 3 sheet and a twisted copy (16 vertices): small enough for gradgradcheck."""
+    rng = np.random.default_rng(seed)
+    V, F = shapes.grid(3, 3)
+    A = shapes.roll(V, 0.15) + 0.01 * rng.standard_normal(V.shape)
+    B = shapes.twist(shapes.roll(V, 0.2, axis=1), 0.3, axis=0) + 0.01 * rng.standard_normal(V.shape)
+    return A, B, F
 
 
-def _reconstruct(shape, z):
-    from nric.reconstruct import reconstruct_frames
+# --------------------------------------------------------------------------- an independent shell energy
+def _independent_shell_energy(Va, Vb, F, bending_weight, mu, lam):
+    """Shell energy from positions with plain numpy: membrane through the metric tensors of each face in the basis
+    of two edge vectors (G = g^-1 g~), bending through face normals and the hinge angle. Shares no code with nric."""
+    Va, Vb = np.asarray(Va, float), np.asarray(Vb, float)
 
-    return reconstruct_frames(z, shape.topo, like=shape.anchor)
+    def metric(V):
+        e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+        g = np.stack([np.stack([(e1 * e1).sum(1), (e1 * e2).sum(1)], -1),
+                      np.stack([(e2 * e1).sum(1), (e2 * e2).sum(1)], -1)], -2)
+        return g, 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+
+    g, area = metric(Va)
+    gt, _ = metric(Vb)
+    G = np.linalg.solve(g, gt)
+    tr, det = np.trace(G, axis1=1, axis2=2), np.linalg.det(G)
+    membrane = np.sum(area * (mu / 2 * tr + lam / 4 * det - (mu / 2 + lam / 4) * np.log(det) - mu - lam / 4))
+
+    # Hinges: every pair of faces sharing an edge, found by a dictionary of directed edges.
+    owner = {}
+    for f, (i, j, k) in enumerate(F):
+        for a, b, c in ((i, j, k), (j, k, i), (k, i, j)):
+            owner[(a, b)] = (f, c)
+    bending = 0.0
+    for (a, b), (f, c) in owner.items():
+        if a > b or (b, a) not in owner:
+            continue
+        g_face, d = owner[(b, a)]
+
+        def angle(V):
+            n1 = np.cross(V[b] - V[a], V[c] - V[a])
+            n2 = np.cross(V[a] - V[b], V[d] - V[b])
+            e = (V[b] - V[a]) / np.linalg.norm(V[b] - V[a])
+            return np.arctan2(np.dot(np.cross(n1, n2), e), np.dot(n1, n2))
+
+        length2 = np.sum((Va[b] - Va[a]) ** 2)
+        d_e = (area[f] + area[g_face]) / 3.0
+        bending += (angle(Va) - angle(Vb)) ** 2 * length2 / d_e
+    return membrane + bending_weight * bending
 
 
-def test_modules_match_functions(plate):
-    A, B, F = plate
+@pytest.mark.parametrize("name", ["icosphere2", "rolled_grid", "torus"])
+def test_energy_module_matches_independent_implementation(name):
+    V, F = procedural_meshes()[name]
+    rng = np.random.default_rng(3)
+    W = shapes.twist(V, 0.5, axis=2) * (1.0 + 0.1 * np.sin(V[:, [1]])) + 0.01 * rng.standard_normal(V.shape)
     nmap = NRICMap(F)
-    zA, zB = nmap(torch.from_numpy(A)), nmap(torch.from_numpy(B))
-    W = ShellEnergyModule(F)(zA, zB)
-    from nric.energies import shell_energy
+    for bw, mu, lam in ((1e-3, 1.0, 1.0), (0.7, 0.4, 2.0)):
+        module = ShellEnergyModule(F, bending_weight=bw, mu=mu, lam=lam)
+        value = module(nmap(torch.from_numpy(V)), nmap(torch.from_numpy(W))).item()
+        expected = _independent_shell_energy(V, W, F, bw, mu, lam)
+        assert value == pytest.approx(expected, rel=1e-10)
 
-    assert W.item() == pytest.approx(shell_energy(zA.numpy(), zB.numpy(), nmap.topo), rel=1e-14)
-    with pytest.raises(Exception):
-        ShellEnergyModule(F)(zA, torch.cat([-zB[:1], zB[1:]]))  # negative length: refused
+
+# --------------------------------------------------------------------------- gradcheck / gradgradcheck
+def test_map_energy_integrability_modules_gradcheck_and_gradgradcheck():
+    A, B, F = _small_pair()
+    nmap, energy, integ = NRICMap(F), ShellEnergyModule(F, bending_weight=0.1), IntegrabilityModule(F)
+    Va = torch.tensor(A, requires_grad=True)
+    Vb = torch.tensor(B, requires_grad=True)
+    for fn, inputs in (
+        (nmap, (Va,)),
+        (lambda a, b: energy(nmap(a), nmap(b)), (Va, Vb)),
+        (lambda a: integ(nmap(a) * 1.01), (Va,)),  # scaled lengths and angles: not integrable, nonzero G
+    ):
+        assert torch.autograd.gradcheck(fn, inputs)
+        assert torch.autograd.gradgradcheck(fn, inputs)
+
+
+class _Method(torch.nn.Module):
+    """``forward()`` calls one method of a module, so ``torch.func.functional_call`` can swap its parameters."""
+
+    def __init__(self, inner, method):
+        super().__init__()
+        self.inner, self.method = inner, method
+
+    def forward(self):
+        return getattr(self.inner, self.method)()
+
+
+@pytest.mark.parametrize("parametrization", ["admissible", "raw"])
+def test_shape_outputs_gradcheck_and_gradgradcheck(parametrization):
+    A, _, F = _small_pair()
+    shape = NRICShape(A, F, parametrization=parametrization)
+    names = [f"inner.{n}" for n, _ in shape.named_parameters()]
+    rng = np.random.default_rng(1)
+    params = tuple(torch.tensor(p.detach().numpy() + 0.01 * rng.standard_normal(p.shape), requires_grad=True)
+                   for p in shape.parameters())
+    for method in ("forward", "integrability"):
+        wrapper = _Method(shape, method)
+
+        def fn(*ps, wrapper=wrapper):
+            return functional_call(wrapper, dict(zip(names, ps)), ())
+
+        assert torch.autograd.gradcheck(fn, params)
+        assert torch.autograd.gradgradcheck(fn, params)
+
+
+# --------------------------------------------------------------------------- round trips and solver agreement
+def test_shape_round_trip(procedural_mesh):
+    name, V, F = procedural_mesh
+    for parametrization in ("admissible", "raw"):
+        shape = NRICShape(V, F, parametrization=parametrization)
+        assert (shape().detach() - torch.from_numpy(V)).abs().max() <= 1e-9 * bbox_diagonal(V)
+        assert shape.integrability().abs().max() <= 1e-10
 
 
 def test_geodesic_module_solves_like_interpolate(plate):
@@ -74,6 +167,70 @@ def test_geodesic_module_trains_with_torch_optimizers(plate):
     assert geo.z_inner.grad is not None and torch.isfinite(geo.z_inner.grad).all()
 
 
+# --------------------------------------------------------------------------- batches
+def test_batched_modules_equal_a_loop_over_single_shapes():
+    A, B, F = _small_pair()
+    rng = np.random.default_rng(5)
+    Vs = np.stack([A, B, A + 0.02 * rng.standard_normal(A.shape)])
+    Vt = torch.from_numpy(Vs)
+    nmap, energy, integ = NRICMap(F), ShellEnergyModule(F, bending_weight=0.2), IntegrabilityModule(F)
+    Z = nmap(Vt)
+    Zn = Z * 1.02
+    checks = [
+        (Z, [nmap(v) for v in Vt]),
+        (energy(Z, Zn), [energy(a, b) for a, b in zip(Z, Zn)]),
+        (integ(Zn), [integ(z) for z in Zn]),
+    ]
+    shape = NRICShape(Vs, F)
+    singles = [NRICShape(v, F) for v in Vs]
+    with torch.no_grad():
+        for s, p in zip(singles, torch.unbind(shape.length_params)):
+            s.length_params.copy_(p + 0.01)
+        shape.length_params.add_(0.01)
+    checks.append((shape(), [s() for s in singles]))
+    checks.append((shape.integrability(), [s.integrability() for s in singles]))
+    for batched, loop in checks:
+        assert (batched - torch.stack(loop)).abs().max() <= 1e-12
+
+
+def test_discrete_geodesic_batch_of_pairs_equals_single_paths():
+    A, B, F = _small_pair()
+    As, Bs = torch.from_numpy(np.stack([A, B])), torch.from_numpy(np.stack([B, A]))
+    geo = DiscreteGeodesic(As, Bs, F, 3)
+    singles = [DiscreteGeodesic(a, b, F, 3) for a, b in zip(As, Bs)]
+    assert geo.z_inner.shape == (2, 2, 2 * Topology.from_faces(F).n_edges)
+    assert (geo() - torch.stack([s() for s in singles])).abs().max() <= 1e-12
+    results = geo.solve()
+    assert len(results) == 2 and all(r.success for r in results)
+    for k, s in enumerate(singles):
+        s.solve()
+        assert (geo.z_inner[k] - s.z_inner).abs().max() <= 1e-9
+        assert (geo.vertices()[k] - s.vertices()).abs().max() <= 1e-9
+
+
+# --------------------------------------------------------------------------- dtypes
+def test_float32_within_1e5_of_float64():
+    A, B, F = _small_pair()
+    nmap, energy, integ = NRICMap(F), ShellEnergyModule(F, bending_weight=0.2), IntegrabilityModule(F)
+    V64 = torch.from_numpy(A)
+    V32 = V64.float()
+    z64, z32 = nmap(V64), nmap(V32)
+    assert z32.dtype == torch.float32
+    pairs = [(z32, z64)]
+    zb64 = nmap(torch.from_numpy(B))
+    pairs.append((energy(z32, zb64.float()), energy(z64, zb64)))
+    # G is a difference of quaternion components of size 1: compare where it is well away from zero.
+    E = integ.topo.n_edges
+    bend = torch.cat([torch.ones(E), torch.full((E,), 3.0)]).double()
+    pairs.append((integ(z32 * bend.float()), integ(z64 * bend)))
+    shape = NRICShape(A, F)
+    shape32 = NRICShape(A, F).float()
+    pairs.append((shape32(), shape()))
+    for low, high in pairs:
+        assert low.dtype == torch.float32
+        assert (low.double() - high).abs().max() <= 1e-5 * high.abs().max()
+
+
 def test_float32_stays_float32(plate):
     A, B, F = plate
     geo = DiscreteGeodesic(A, B, F, 3).float()
@@ -82,6 +239,14 @@ def test_float32_stays_float32(plate):
     assert geo.z_inner.dtype == torch.float32
 
 
+def test_float64_never_downcast():
+    A, _, F = _small_pair()
+    energy = ShellEnergyModule(F)
+    z = NRICMap(F)(torch.from_numpy(A))
+    assert energy(z.float(), z).dtype == torch.float64  # mixed input promotes, never truncates
+
+
+# --------------------------------------------------------------------------- state and errors
 def test_state_dict_round_trip(plate):
     A, B, F = plate
     geo = DiscreteGeodesic(A, B, F, 3)
@@ -89,9 +254,39 @@ def test_state_dict_round_trip(plate):
     other = DiscreteGeodesic(A, B, F, 3)
     other.load_state_dict(geo.state_dict())
     assert torch.equal(other.z_inner, geo.z_inner)
+    shape = NRICShape(A, F)
+    with torch.no_grad():
+        shape.length_params.add_(0.05)
+    copy = NRICShape(A, F)
+    copy.load_state_dict(shape.state_dict())
+    assert torch.equal(copy(), shape())
+
+
+def test_energy_module_check_names_the_face(plate):
+    A, B, F = plate
+    nmap = NRICMap(F)
+    zA, zB = nmap(torch.from_numpy(A)), nmap(torch.from_numpy(B))
+    bad = zB.clone()
+    bad[0] = 10.0  # edge 0 longer than the other two sides of its faces together
+    with pytest.raises(InadmissibleNRICError, match=r"z_def: deformed face \d+ .* violates the triangle inequality"):
+        ShellEnergyModule(F)(zA, bad)
+    assert ShellEnergyModule(F, check=False)(zA, bad).item() == float("inf")
+    assert "triangle inequality" in ShellEnergyModule(F).diagnose(zA, bad)
 
 
 def test_bad_arguments(plate):
     A, B, F = plate
-    with pytest.raises(ValueError, match="n_steps"):
+    with pytest.raises(ValueError, match="n_steps must be an integer >= 2"):
         DiscreteGeodesic(A, B, F, 1)
+    with pytest.raises(ValueError, match=r"A, B: expected the same shape"):
+        DiscreteGeodesic(A, B[:-1], F, 3)
+    with pytest.raises(ValueError, match="parametrization: expected one of"):
+        NRICShape(A, F, parametrization="lengths")
+    with pytest.raises(TypeError, match="V: expected floating-point positions"):
+        NRICShape(np.zeros((len(A), 3), np.int64), F)
+    with pytest.raises(ValueError, match=r"V: expected shape \(\.\.\., n_vertices, 3\)"):
+        NRICShape(A[:, :2], F)
+    with pytest.raises(ValueError, match="rebase: only the 'admissible' parametrisation"):
+        NRICShape(A, F, parametrization="raw").rebase()
+    with pytest.raises(ValueError, match=r"V: expected shape \(\.\.\., n_vertices=121, 3\)"):
+        NRICMap(F)(torch.zeros(120, 3, dtype=torch.float64))

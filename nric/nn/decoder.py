@@ -33,10 +33,11 @@ reference's. Without ``reference`` the seed face sits canonically (node 2 at the
 the xy-plane with y > 0). So ``NRICDecoder(F, reference=V)(nric_map(V))`` is ``V`` itself, and the output of
 every method is the same function of ``z`` where both apply.
 
-Inadmissible input (a triangle inequality fails) gives finite positions and finite gradients with both methods:
-``"frames"`` counts such a triangle's corner angles as 0 (with zero derivatives), and the least-squares fit has
-a finite residual for any finite ``z``. ``check=True`` raises :class:`~nric.errors.InadmissibleNRICError`
-naming the face instead (a host synchronisation).
+Inadmissible input (a triangle inequality fails): ``"frames"`` gives finite positions and finite gradients (such
+a triangle's corner angles count as 0, with zero derivatives); the least squares raises
+:class:`~nric.errors.InadmissibleNRICError` naming the face (its best fit would flatten that triangle, where
+angles and derivatives do not exist). ``check=True`` makes ``"frames"`` raise too (a host synchronisation).
+Networks that output lengths can stay admissible by construction with :func:`nric.nn.admissible_lengths`.
 """
 
 from __future__ import annotations
@@ -85,8 +86,9 @@ class _LeastSquaresFit(StationaryProblem):
     """Stationary point of ``Phi(X; z)`` for one ``z``; ``y`` is ``X`` flattened vertex-major (``3 v + c``)."""
 
     def __init__(self, topo: Topology, weights: np.ndarray, bending_weight: float, seed_faces, seed_vertices,
-                 max_iter: int, spd_backend: str):
+                 max_iter: int, spd_backend: str, reference: np.ndarray | None = None):
         self.topo = topo
+        self.reference = reference  # (n_vertices, 3) float64: fallback start of the Gauss-Newton iteration
         self.weights = weights  # (2E,) reconstruction weights of the reference (NRIC.md 4.2)
         self.bending_weight = bending_weight
         E, ie = topo.n_edges, topo.interior_edges
@@ -146,12 +148,20 @@ class _LeastSquaresFit(StationaryProblem):
     def solve_point(self, params):
         (z,) = params
         z = z.detach().cpu().to(torch.float64)
-        start = reconstruct_frames(z, self.topo, seed_face=self.seed_faces).numpy()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ConvergenceWarning)  # the Newton polish below decides
-            fit = reconstruct_least_squares(z, self.topo, V0=start, weights=self.weights,
-                                            bending_weight=self.bending_weight, max_iter=self.max_iter,
-                                            tol=1e-12, align=False, solver=self.spd_backend)
+        # Inadmissible lengths have no smooth best fit (it flattens the offending triangles, where the angles and
+        # their derivatives are undefined): refuse them with the face named.
+        check_admissible(z, self.topo)
+        # Start from the frames reconstruction (close for near-integrable z); where that start is degenerate
+        # (inadmissible z can collapse triangles) or Gauss-Newton fails from it, start from the reference.
+        starts = [reconstruct_frames(z, self.topo, seed_face=self.seed_faces).numpy(), self.reference]
+        for start in starts:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)  # the Newton polish below decides
+                fit = reconstruct_least_squares(z, self.topo, V0=start, weights=self.weights,
+                                                bending_weight=self.bending_weight, max_iter=self.max_iter,
+                                                tol=1e-12, align=False, solver=self.spd_backend)
+            if fit.success and np.isfinite(fit.residual):
+                break
         X = np.asarray(fit.V, np.float64).reshape(-1)
         self.free = free = self._gauge(X.reshape(-1, 3))
         spd = SPDSolver(self.spd_backend)
@@ -177,6 +187,10 @@ class _LeastSquaresFit(StationaryProblem):
                     np.abs(grad_new[free]).max() < np.abs(g_free).max()):
                 break
             X, phi, grad, H = X_new, phi_new, grad_new, H_new
+        g_max = float(np.abs(grad[free]).max(initial=0.0))
+        if g_max > 1e-8 * scale:
+            warnings.warn(f"NRICDecoder: the least-squares fit did not reach a stationary point (max |grad Phi| = "
+                          f"{g_max:.2e}); its implicit gradient is inexact", ConvergenceWarning, stacklevel=4)
         self.factor = spd.factorize(H[free][:, free])
         self.phi = phi
         return torch.from_numpy(X)
@@ -248,7 +262,9 @@ class NRICDecoder(nn.Module):
             seed_frame = frames_of_faces(ref, plan.seed_vertices)
             seed_position = ref[plan.seed_vertices[:, 2]]
             weights = reconstruction_weights(ref, self.topo)
+            self._reference = ref.numpy()
         else:
+            self._reference = None
             n_comp = len(self._seed_vertices)
             seed_frame = canonical_seed_frame().expand(n_comp, 3, 3).clone()
             seed_position = torch.zeros(n_comp, 3, dtype=torch.float64)
@@ -279,7 +295,7 @@ class NRICDecoder(nn.Module):
 
     def _least_squares_one(self, z: torch.Tensor) -> torch.Tensor:
         problem = _LeastSquaresFit(self.topo, self._weights, self.bending_weight, self.seed_faces,
-                                   self._seed_vertices, self.max_iter, self.spd_backend)
+                                   self._seed_vertices, self.max_iter, self.spd_backend, self._reference)
         z64 = z.to(device="cpu", dtype=torch.float64)
         y = stationary_point(problem, (z64,))
         V = self._place(y.reshape(-1, 3))

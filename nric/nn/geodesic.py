@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import warnings
 
 import numpy as np
 import scipy.sparse as sp
@@ -42,6 +43,7 @@ from torch import nn
 
 from ..coords import nric_map
 from ..energies import ShellEnergy
+from ..errors import ConvergenceWarning
 from ..integrability import Integrability
 from ..linalg import NotPositiveDefiniteError, SPDSolver
 from ..path import NRICPathProblem, free_indices
@@ -82,7 +84,7 @@ class _PathEnergy:
     def __init__(self, topo, bending_weight, mu, lam):
         self.weights = (bending_weight, mu, lam)
         self.tensor_weights = any(isinstance(w, torch.Tensor) for w in self.weights)
-        floats = tuple(float(w) for w in self.weights)
+        floats = tuple(float(w.detach()) if isinstance(w, torch.Tensor) else float(w) for w in self.weights)
         self.solver_energy = ShellEnergy(topo, bending_weight=floats[0], mu=floats[1], lam=floats[2])
         if self.tensor_weights:
             mu_only = ShellEnergy(topo, bending_weight=0.0, mu=1.0, lam=0.0)
@@ -168,12 +170,16 @@ class _GeodesicKKT(StationaryProblem):
             x0 = problem.x_from_path(Z0)
         else:
             x0 = problem.x_from_path(np.asarray(self.start, np.float64))
-        options = {"tol_constraint": 1e-13, "tol_optimality": 1e-12, "max_iter": 100, "warn": False}
+        options = {"tol_constraint": 1e-13, "tol_optimality": 1e-11, "max_iter": 100, "warn": False}
         options.update(self.solver_options)
         result = kkt_newton(problem, x0, **options)
-        if not result.success and result.constraint_violation > 1e-9:
-            raise RuntimeError(f"geodesic_path: the KKT solver did not converge ({result.message}; max |c| = "
-                               f"{result.constraint_violation:.2e}, max |grad L| = {result.optimality:.2e})")
+        if not result.success:
+            message = (f"geodesic_path: the KKT solver did not converge ({result.message}; max |c| = "
+                       f"{result.constraint_violation:.2e}, max |grad L| = {result.optimality:.2e})")
+            if result.constraint_violation > 1e-9:
+                raise RuntimeError(message)
+            warnings.warn(message + "; the path is feasible, its gradient may be inexact", ConvergenceWarning,
+                          stacklevel=5)
         self.problem, self.result = problem, result
         lam = result.lam if result.lam is not None else np.zeros(0)
         return torch.from_numpy(np.concatenate([result.x, lam]))
@@ -287,7 +293,7 @@ def geodesic_path(A, B, F, n_steps: int, *, bending_weight=1e-3, mu=1.0, lam=1.0
         Also return the solver results (one :class:`nric.optim.SolverResult` per batch item).
     **solver_options
         Passed to :func:`nric.optim.kkt_newton` (defaults here: ``tol_constraint=1e-13``,
-        ``tol_optimality=1e-12``, so that the implicit gradient is accurate).
+        ``tol_optimality=1e-11``, so that the implicit gradient is accurate).
 
     Returns
     -------
@@ -314,7 +320,7 @@ def geodesic_path(A, B, F, n_steps: int, *, bending_weight=1e-3, mu=1.0, lam=1.0
     if topo.n_vertices != A.shape[-2]:
         raise ValueError(f"A: expected {topo.n_vertices} vertices (from F), got {A.shape[-2]}")
     weights = tuple(_energy_parameter(v, n) for v, n in ((bending_weight, "bending_weight"), (mu, "mu"), (lam, "lam")))
-    ShellEnergy(topo, *(float(w) for w in weights))  # validates the values
+    _PathEnergy(topo, *weights)  # validates the values
     batch = A.shape[:-2]
     A_flat, B_flat = A.reshape(-1, *A.shape[-2:]), B.reshape(-1, *B.shape[-2:])
     paths, infos = [], []
