@@ -130,6 +130,21 @@ def test_shape_outputs_gradcheck_and_gradgradcheck(parametrization):
         assert torch.autograd.gradgradcheck(fn, params)
 
 
+def test_discrete_geodesic_outputs_gradcheck_and_gradgradcheck():
+    V, F = shapes.grid(2, 2)
+    A = shapes.roll(V, 0.1) + 0.01 * np.random.default_rng(0).standard_normal(V.shape)
+    B = shapes.roll(V, 0.2, axis=1)
+    geo = DiscreteGeodesic(A, B, F, 2)
+    z_inner = geo.z_inner.detach().clone().requires_grad_()
+    wrappers = {m: _Method(geo, m) for m in ("forward", "integrability", "vertices")}
+    for method, wrapper in wrappers.items():
+        def fn(z, wrapper=wrapper):
+            return functional_call(wrapper, {"inner.z_inner": z}, ())
+
+        assert torch.autograd.gradcheck(fn, (z_inner,)), method
+        assert torch.autograd.gradgradcheck(fn, (z_inner,)), method
+
+
 # --------------------------------------------------------------------------- round trips and solver agreement
 def test_shape_round_trip(procedural_mesh):
     name, V, F = procedural_mesh
@@ -233,8 +248,11 @@ def test_float32_within_1e5_of_float64():
 
 def test_float32_stays_float32(plate):
     A, B, F = plate
+    geo64 = DiscreteGeodesic(A, B, F, 3)
     geo = DiscreteGeodesic(A, B, F, 3).float()
     assert geo().dtype == torch.float32 and geo.integrability().dtype == torch.float32
+    assert abs(geo().item() - geo64().item()) <= 1e-5 * geo64().item()
+    assert (geo.vertices().double() - geo64.vertices()).abs().max() <= 1e-5 * geo64.vertices().abs().max()
     geo.solve()  # solved in float64 on the CPU, written back in float32
     assert geo.z_inner.dtype == torch.float32
 

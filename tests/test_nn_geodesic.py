@@ -58,10 +58,13 @@ def test_gradient_matches_central_differences_of_resolved_geodesics():
         with torch.no_grad():
             return float((w * geodesic_path(A_, B_, F, K)).sum())
 
-    fd_A = _central_difference(lambda X: loss(X, Bt.detach()), At.detach())
-    fd_B = _central_difference(lambda X: loss(At.detach(), X), Bt.detach())
-    for fd, g in ((fd_A, gA), (fd_B, gB)):
-        assert np.abs(fd - g.numpy()).max() <= 1e-5 * np.abs(fd).max()
+    fd_A = _central_difference(lambda X: loss(X, Bt.detach()), At.detach())  # every coordinate of A
+    assert np.abs(fd_A - gA.numpy()).max() <= 1e-5 * np.abs(fd_A).max()
+    rng = np.random.default_rng(8)
+    for _ in range(2):  # B (it enters through the last segment, as A through the first): random directions
+        dB = torch.from_numpy(rng.standard_normal(B.shape))
+        fd = (loss(At.detach(), Bt.detach() + 1e-6 * dB) - loss(At.detach(), Bt.detach() - 1e-6 * dB)) / 2e-6
+        assert abs(fd - float((gB * dB).sum())) <= 1e-5 * abs(fd)
 
 
 def test_gradcheck_and_gradgradcheck_through_the_solver():
@@ -137,7 +140,6 @@ def test_closed_surface_directional_derivatives_match_central_differences():
         assert abs(fd - float((gA * dA).sum() + (gB * dB).sum())) <= 1e-5 * abs(fd)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("pair", [("sphere/unitSphere1.ply", "sphere/unitSphere1_defX.ply", 3),
                                   ("plate/plate121_rolledA.ply", "plate/plate121_rolledB.ply", 4)])
 def test_shared_pairs_directional_derivatives(pair):

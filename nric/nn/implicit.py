@@ -69,18 +69,11 @@ def _partials(fn, tensors, needs):
     """Gradients of the scalar ``fn(*tensors)`` with respect to the tensors flagged in ``needs`` (None elsewhere),
     each taken with the others held fixed at this transform level (torch.func), so that ordinary autograd can
     still differentiate the result with respect to everything."""
-    out = []
-    for k, (t, need) in enumerate(zip(tensors, needs)):
-        if not need:
-            out.append(None)
-            continue
-
-        def at(t_, k=k):
-            args = list(tensors)
-            args[k] = t_
-            return fn(*args)
-
-        out.append(func_grad(at)(t))
+    argnums = tuple(k for k, need in enumerate(needs) if need)
+    out = [None] * len(tensors)
+    if argnums:
+        for k, g in zip(argnums, func_grad(fn, argnums=argnums)(*tensors)):  # one reverse pass for all of them
+            out[k] = g
     return out
 
 
