@@ -34,8 +34,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from nric import shapes  # noqa: E402
 from nric.coords import nric_map  # noqa: E402
-from nric.nn import (IntegrabilityModule, NRICDecoder, NRICMap, ShellEnergyModule, admissible_lengths,  # noqa: E402
-                     geodesic_path, length_box)
+from nric.nn import (  # noqa: E402
+    IntegrabilityModule,
+    NRICDecoder,
+    NRICMap,
+    ShellEnergyModule,
+    admissible_lengths,
+    geodesic_path,
+    length_box,
+)
 from nric.topology import Topology  # noqa: E402
 
 
@@ -95,7 +102,7 @@ def main(steps: int = 1500, resolution: int = 10, n_per_branch: int = 12, n_step
     """Train, interpolate, compare; returns the numbers (also printed with ``verbose``)."""
     torch.manual_seed(0)
     start = time.perf_counter()
-    V, F, labels = rolled_family(resolution, n_per_branch)
+    V, F, _ = rolled_family(resolution, n_per_branch)
     flat, _ = shapes.grid(resolution, resolution)
     topo = Topology.from_faces(F)
     nmap, integrability = NRICMap(topo), IntegrabilityModule(topo)

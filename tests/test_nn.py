@@ -61,7 +61,7 @@ def _independent_shell_energy(Va, Vb, F, bending_weight, mu, lam):
             continue
         g_face, d = owner[(b, a)]
 
-        def angle(V):
+        def angle(V, a=a, b=b, c=c, d=d):
             n1 = np.cross(V[b] - V[a], V[c] - V[a])
             n2 = np.cross(V[a] - V[b], V[d] - V[b])
             e = (V[b] - V[a]) / np.linalg.norm(V[b] - V[a])
@@ -147,7 +147,7 @@ def test_discrete_geodesic_outputs_gradcheck_and_gradgradcheck():
 
 # --------------------------------------------------------------------------- round trips and solver agreement
 def test_shape_round_trip(procedural_mesh):
-    name, V, F = procedural_mesh
+    _, V, F = procedural_mesh
     for parametrization in ("admissible", "raw"):
         shape = NRICShape(V, F, parametrization=parametrization)
         assert (shape().detach() - torch.from_numpy(V)).abs().max() <= 1e-9 * bbox_diagonal(V)

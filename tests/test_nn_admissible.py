@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 from conftest import load_shared, procedural_meshes
@@ -62,7 +61,7 @@ def test_admissible_map_gradcheck_and_gradgradcheck():
 
 
 def test_box_rejects_bad_input():
-    _, F, topo, l0 = _reference("octahedron")
+    _, _, topo, l0 = _reference("octahedron")
     bad = l0.clone()
     bad[topo.face_edges[2, 0]] = 10.0
     with pytest.raises(ValueError, match=r"reference_lengths: face \d+ .* has no positive triangle-inequality margin"):

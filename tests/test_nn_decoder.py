@@ -41,7 +41,7 @@ def _small_sheet(seed=0):
 
 @pytest.mark.parametrize("method", ["frames", "least_squares", "auto"])
 def test_decoder_of_nric_map_reproduces_the_mesh(procedural_mesh, method):
-    name, V, F = procedural_mesh
+    _, V, F = procedural_mesh
     moved = V @ _rotation(4).T + np.array([0.3, -1.0, 2.0])
     z = NRICMap(F)(torch.from_numpy(moved))
     decoder = NRICDecoder(F, reference=V, method=method)

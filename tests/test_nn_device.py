@@ -86,7 +86,7 @@ def test_forward_and_backward_on_the_meta_device():
     with the tensor constructors disabled so does any per-call host-to-device copy or numpy call."""
     V, F = _mesh()
     pipelines, shape = _pipelines(V, F, "meta", torch.float64)
-    for name, (fn, x) in pipelines.items():
+    for fn, x in pipelines.values():
         _run(fn, x, shape)  # warm the per-device index caches
     with _Forbidden():
         for name, (fn, x) in pipelines.items():
@@ -130,7 +130,7 @@ def test_cuda_matches_cpu_without_synchronisation(dtype):
     V, F = _mesh()
     cpu, shape_cpu = _pipelines(V, F, "cpu", dtype)
     gpu, shape_gpu = _pipelines(V, F, "cuda", dtype)
-    for name, (fn, x) in gpu.items():
+    for fn, x in gpu.values():
         _run(fn, x, shape_gpu)  # warm caches (index tensors are copied to the device once, here)
     torch.cuda.synchronize()
     outputs = {}

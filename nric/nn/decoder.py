@@ -58,8 +58,14 @@ from ..frames import frames_of_faces
 from ..integrability import _operator as _integrability_operator
 from ..integrability import check_admissible
 from ..linalg import NotPositiveDefiniteError, SPDSolver
-from ..reconstruct import (_check_seed_face, _frame_plan, canonical_seed_frame, reconstruct_frames,
-                           reconstruct_least_squares, reconstruction_weights)
+from ..reconstruct import (
+    _check_seed_face,
+    _frame_plan,
+    canonical_seed_frame,
+    reconstruct_frames,
+    reconstruct_least_squares,
+    reconstruction_weights,
+)
 from ..topology import Topology
 from .implicit import StationaryProblem, stationary_point
 

@@ -199,7 +199,7 @@ class _GeodesicKKT(StationaryProblem):
         dj = JtJ.diagonal()
         mean_h = max(float(np.abs(HL.diagonal()).mean()), 1e-300)
         rho = self.rho_ratio * mean_h / float(dj.mean()) if self.m and dj.mean() > 0 else 0.0
-        for attempt in range(4):  # rho large enough to make H_L + rho J^T J definite off the tangent space
+        for _ in range(4):  # rho large enough to make H_L + rho J^T J definite off the tangent space
             try:
                 factor = spd.factorize((HL + rho * JtJ).tocsr())
                 break
@@ -225,7 +225,7 @@ class _GeodesicKKT(StationaryProblem):
         return HL @ u - J.T @ v, -(J @ u)
 
     def _solve_once(self, gx, gl):
-        HL, J, rho, factor, projector = self._kkt
+        _, J, rho, factor, projector = self._kkt
         solve = lambda b: np.asarray(factor.solve(b)).reshape(-1)  # noqa: E731
         if not self.m:
             return solve(gx), np.zeros(0)

@@ -86,7 +86,7 @@ class _SymmetricSolve(torch.autograd.Function):
 
     @staticmethod
     def setup_context(ctx, inputs, output):
-        rhs, problem, y, *params = inputs
+        _, problem, y, *params = inputs
         ctx.problem = problem
         ctx.n_params = len(params)
         ctx.save_for_backward(y, output, *params)
