@@ -137,7 +137,7 @@ def _forward(V: torch.Tensor, topo: Topology) -> torch.Tensor:
     _, _, _, _, d, Nk, Nl = _hinges(V, idx)
     sin_part = _dot(_cross(Nk, Nl), d) / torch.sqrt(_dot(d, d))
     angles = torch.atan2(sin_part, _dot(Nk, Nl))
-    padded = torch.cat([angles, torch.zeros_like(angles[..., :1])], dim=-1)
+    padded = torch.cat([angles, angles.new_zeros(*angles.shape[:-1], 1)], dim=-1)
     dihedrals = padded.index_select(-1, idx["dihedral_slot"])
     return torch.cat([lengths, dihedrals], dim=-1)
 
@@ -192,7 +192,7 @@ def _jvp(V: torch.Tensor, V_dot: torch.Tensor, topo: Topology) -> torch.Tensor:
     len_dot = _dot(dl, _sub(dj, di))
     hinge_dot = _gather(V_dot, idx["hinge"], 4)
     angle_dot = sum(_dot(gv, vd) for gv, vd in zip(g, hinge_dot))
-    padded = torch.cat([angle_dot, torch.zeros_like(angle_dot[..., :1])], dim=-1)
+    padded = torch.cat([angle_dot, angle_dot.new_zeros(*angle_dot.shape[:-1], 1)], dim=-1)
     return torch.cat([len_dot, padded.index_select(-1, idx["dihedral_slot"])], dim=-1)
 
 

@@ -164,3 +164,14 @@ def test_cuda_inputs_to_the_solver_boundaries():
     assert geo.z_inner.device.type == "cuda"
     out = NRICDecoder(F, reference=V).cuda()(Z[1])
     assert out.device.type == "cuda"
+
+
+def test_torch_func_on_a_mesh_without_interior_edges():
+    """A single triangle: no dihedral slots to fill, the forward and forward-mode rules still apply."""
+    F = np.array([[0, 1, 2]])
+    V = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.2, 0.9, 0.0]], dtype=torch.float64)
+    nmap = NRICMap(F)
+    Vb = torch.stack([V, 2 * V])
+    assert (torch.func.vmap(nmap)(Vb) - nmap(Vb)).abs().max() == 0
+    assert (torch.func.jacfwd(nmap)(V) - torch.func.jacrev(nmap)(V)).abs().max() <= 1e-15
+    assert torch.autograd.gradcheck(nmap, (V.clone().requires_grad_(),), check_forward_ad=True)
