@@ -114,8 +114,7 @@ def test_closed_surface_gradient_is_independent_of_the_redundant_multipliers():
     rhs = _weights(kkt.n + kkt.m, 2)
     rhs[kkt.n:] = 0
     u0 = kkt.solve_linear(rhs)[: kkt.n]
-    lam = kkt.result.lam.copy()
-    kkt.result.lam = lam + redundant @ np.random.default_rng(3).standard_normal(redundant.shape[1])
+    kkt.lam = kkt.lam + redundant @ np.random.default_rng(3).standard_normal(redundant.shape[1])
     kkt._kkt = None  # refactorise with the shifted multipliers
     u1 = kkt.solve_linear(rhs)[: kkt.n]
     assert (u1 - u0).abs().max() <= 1e-7 * u0.abs().max()

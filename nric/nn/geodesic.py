@@ -173,20 +173,34 @@ class _GeodesicKKT(StationaryProblem):
         options = {"tol_constraint": 1e-13, "tol_optimality": 1e-11, "max_iter": 100, "warn": False}
         options.update(self.solver_options)
         result = kkt_newton(problem, x0, **options)
+        self.problem, self.result = problem, result
+        # The multipliers the backward uses: least squares for grad E = J^T lam at the solution (regularised
+        # normal equations, minimum norm along redundant rows). The solver's own estimate can lag behind x
+        # along nearly redundant rows (seen: max |grad L| 2e-7 with the solver's lam, 3e-11 with these).
+        _, g = problem.objective(result.x, 1)
+        if self.m:
+            _, J = problem.constraints(result.x, 1)
+            JJt = (J @ J.T).tocsr()
+            eps = 1e-12 * max(float(JJt.diagonal().mean()), 1e-300)
+            normal = SPDSolver(self.spd_backend).factorize(JJt + eps * sp.identity(self.m, format="csr"))
+            lam = np.asarray(normal.solve(J @ g)).reshape(-1)
+            optimality = float(np.abs(g - J.T @ lam).max(initial=0.0))
+        else:
+            lam, optimality = np.zeros(0), float(np.abs(g).max(initial=0.0))
+        self.lam, self.optimality = lam, optimality
         if not result.success:
             message = (f"geodesic_path: the KKT solver did not converge ({result.message}; max |c| = "
-                       f"{result.constraint_violation:.2e}, max |grad L| = {result.optimality:.2e})")
+                       f"{result.constraint_violation:.2e}, max |grad L| = {optimality:.2e} with least-squares "
+                       f"multipliers)")
             if result.constraint_violation > 1e-9:
                 raise RuntimeError(message)
-            warnings.warn(message + "; the path is feasible, its gradient may be inexact", ConvergenceWarning,
-                          stacklevel=5)
-        self.problem, self.result = problem, result
-        lam = result.lam if result.lam is not None else np.zeros(0)
+            if optimality > 1e-9 * max(1.0, float(np.abs(g).max(initial=0.0))):
+                warnings.warn(message + "; the path is feasible, its gradient may be inexact", ConvergenceWarning,
+                              stacklevel=5)
         return torch.from_numpy(np.concatenate([result.x, lam]))
 
     def _factorize(self):
-        problem, x = self.problem, self.result.x
-        lam = self.result.lam if self.m else np.zeros(0)
+        problem, x, lam = self.problem, self.result.x, self.lam
         _, _, H = problem.objective(x, 2)
         if self.m:
             _, J = problem.constraints(x, 1)
