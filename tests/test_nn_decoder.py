@@ -159,6 +159,8 @@ def test_bad_arguments():
         NRICDecoder(F, reference=V, method="tree")
     with pytest.raises(ValueError, match=r"reference: expected shape \(n_vertices=9, 3\)"):
         NRICDecoder(F, reference=V[:, :2])
+    with pytest.raises(ValueError, match=r"bending_weight: expected a finite number > 0"):
+        NRICDecoder(F, reference=V, bending_weight=0.0)
     decoder = NRICDecoder(F, reference=V)
     with pytest.raises(ValueError, match=r"z: expected shape \(\.\.\., 2 \* n_edges = 32\)"):
         decoder(torch.zeros(5, dtype=torch.float64))

@@ -219,7 +219,7 @@ class NRICDecoder(nn.Module):
         squares. Required for ``"least_squares"`` and ``"auto"``.
     method : {"least_squares", "frames", "auto"}
     bending_weight : float
-        Weight of the squared angle residuals in the least squares (NRIC.md §4.2; default 1e-3).
+        Weight (> 0) of the squared angle residuals in the least squares (NRIC.md §4.2; default 1e-3).
     seed_face : int or sequence of int, optional
         Seed face per component (default: the lowest-index face of each component).
     integrable_tol : float
@@ -248,8 +248,9 @@ class NRICDecoder(nn.Module):
         if reference is None and method != "frames":
             raise ValueError(f"reference: method {method!r} needs a reference mesh (placement and least-squares "
                              f"weights); pass reference=V of shape (n_vertices, 3) or use method='frames'")
-        if not (bending_weight >= 0 and math.isfinite(bending_weight)):
-            raise ValueError(f"bending_weight: expected a finite number >= 0, got {bending_weight!r}")
+        if not (bending_weight > 0 and math.isfinite(bending_weight)):
+            raise ValueError(f"bending_weight: expected a finite number > 0 (lengths alone do not fix a flexible "
+                             f"surface, so the least squares needs the angles), got {bending_weight!r}")
         self.method = method
         self.bending_weight = float(bending_weight)
         self.integrable_tol = float(integrable_tol)
