@@ -38,7 +38,7 @@ import torch
 
 from .coords import nric_jacobian, nric_map
 from .errors import ConvergenceWarning
-from .frames import edge_transition_quaternion, face_corner_angles, frames_of_faces
+from .frames import _index_tensor, _transition_quaternion, _transition_tables, face_corner_angles, frames_of_faces
 from .linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_order
 from .quaternion import quat_to_matrix
 from .topology import DualTree, Topology
@@ -162,6 +162,7 @@ class _FramePlan:
     place_from: torch.Tensor  # (n_placements,) the placed vertex it hangs from (local node L + 2)
     place_edge: torch.Tensor  # (n_placements,) edge joining them (local edge L + 1)
     place_slices: list  # per level after the seeds: slice of placements
+    transition: dict | None  # transition-rotation tables of the step edges (nric.frames), None without steps
 
 
 def _frame_plan(topo: Topology, seed_faces, device) -> _FramePlan:
@@ -208,14 +209,30 @@ def _frame_plan(topo: Topology, seed_faces, device) -> _FramePlan:
         place_from=t(place_from),
         place_edge=t(place_edge),
         place_slices=place_slices,
+        transition=_transition_tables(topo, via, device) if len(via) else None,
     )
     topo._cache[key] = plan
     return plan
 
 
+def _put_rows(X: torch.Tensor, rows: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """``X[..., rows, :] = values``: in place (cheap, autograd records it), or out of place inside ``torch.func``
+    transforms, where ``values`` may carry a batch dimension that ``X`` has not (vmap)."""
+    try:
+        wrapped = torch._C._functorch.is_functorch_wrapped_tensor(values)
+    except AttributeError:  # pragma: no cover - older torch
+        wrapped = False
+    if wrapped:
+        return X.index_copy(-2, rows, values)
+    X[..., rows, :] = values
+    return X
+
+
 def canonical_seed_frame(dtype=torch.float64, device=None) -> torch.Tensor:
     """``(3, 3)`` frame of the canonical seed placement: ``t = +x``, ``b = +y``, ``n = -z`` (left-handed)."""
-    return torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=dtype, device=device))
+    frame = torch.eye(3, dtype=dtype, device=device)
+    frame[2, 2] = -1.0  # a fill on the device, not a host-to-device copy
+    return frame
 
 
 def reconstruct_frames(z, topo: Topology, *, seed_face=None, seed_frame=None, seed_position=None,
@@ -292,12 +309,12 @@ def reconstruct_frames(z, topo: Topology, *, seed_face=None, seed_frame=None, se
     E = topo.n_edges
     lengths = z[..., :E]
     corner_angles = face_corner_angles(lengths, topo, nan_to_zero=True)  # (..., n_faces, 3)
-    fe = torch.tensor(np.array(topo.face_edges), device=device)
+    fe = _index_tensor(topo, "face_edges", device)
     batch = broadcast_shapes(z.shape[:-1], seed_frame.shape[:-3], seed_position.shape[:-2])
 
     # Frames, level by level: F_child = F_parent R_e (parent is face 0 of e) or F_parent R_e^T.
     if len(plan.step_edges):
-        q = edge_transition_quaternion(z, topo, plan.step_edges, nan_to_zero=True)
+        q = _transition_quaternion(z, plan.transition, nan_to_zero=True)
         R = quat_to_matrix(q)
         R = torch.where(plan.step_forward[:, None, None], R, R.transpose(-1, -2))
     level_frames = [seed_frame.expand(*batch, n_comp, 3, 3)]
@@ -316,9 +333,9 @@ def reconstruct_frames(z, topo: Topology, *, seed_face=None, seed_frame=None, se
     x0 = p + (Fs @ xi0.expand(*batch, n_comp, 3)[..., None])[..., 0]
     x1 = p + (Fs @ xi1.expand(*batch, n_comp, 3)[..., None])[..., 0]
     X = torch.zeros(*batch, topo.n_vertices, 3, dtype=dtype, device=device)
-    X[..., plan.seed_vertices[:, 0], :] = x0
-    X[..., plan.seed_vertices[:, 1], :] = x1
-    X[..., plan.seed_vertices[:, 2], :] = p
+    X = _put_rows(X, plan.seed_vertices[:, 0], x0)
+    X = _put_rows(X, plan.seed_vertices[:, 1], x1)
+    X = _put_rows(X, plan.seed_vertices[:, 2], p)
 
     if step_frames is None or len(plan.place_step) == 0:
         return X
@@ -336,7 +353,7 @@ def reconstruct_frames(z, topo: Topology, *, seed_face=None, seed_frame=None, se
     offsets = lengths[..., plan.place_edge, None] * (placing_frames @ d_local[..., None])[..., 0]
     for s in plan.place_slices:  # loop over BFS levels: a vertex hangs from one placed at an earlier level
         if s.stop > s.start:
-            X[..., plan.place_vertex[s], :] = X[..., plan.place_from[s], :] + offsets[..., s, :]
+            X = _put_rows(X, plan.place_vertex[s], X[..., plan.place_from[s], :] + offsets[..., s, :])
     return X
 
 
