@@ -189,6 +189,32 @@ class NRICPathProblem(PathProblem):
         self._jac = None
         self._chess = None
 
+    # ------------------------------------------------------------------ diagnosis
+    def diagnose(self, x, collapse=1e-3) -> str | None:
+        """What is wrong with the path ``x`` if its inner shapes degenerate, else None.
+
+        A face of an inner shape whose area fell below ``collapse`` times the smaller of its areas in the two
+        ends (or whose triangle inequality fails) is collapsing: in the bending-dominated regime the
+        optimiser lowers the bending energy, weighted by the areas of each step's first shape, that way.
+        """
+        from .triangle import triangle_area
+
+        Z = self.path(x)
+        E = self.topo.n_edges
+        fe = torch.from_numpy(np.array(self.topo.face_edges))
+        lengths = Z[:, :E]
+        with torch.no_grad():
+            areas = triangle_area(lengths[:, fe[:, 0]], lengths[:, fe[:, 1]], lengths[:, fe[:, 2]])
+        ends = torch.minimum(areas[0], areas[-1])
+        ratio = torch.nan_to_num(areas[1:-1] / ends, nan=0.0)
+        if ratio.numel() == 0 or float(ratio.min()) > collapse:
+            return None
+        k, f = divmod(int(torch.argmin(ratio)), self.topo.n_faces)
+        n_bad = int((ratio <= collapse).sum())
+        return (f"the path degenerates: {n_bad} faces of inner shapes have collapsed below {collapse:g} of their "
+                f"area in the ends (worst: face {f} of shape {k + 1}, {float(ratio[k, f]):.2g}); the bending "
+                "energy dominates (lower the bending weight or ratio)")
+
     # ------------------------------------------------------------------ constraints
     def _inner(self, x) -> torch.Tensor:
         return self.path(x)[1:-1]

@@ -124,6 +124,8 @@ def kkt_newton(
     nu = 0.0  # l1 merit penalty
     best = None
     merits = []  # merit function value at every iterate, for the stall test
+    watch, watchdog_pause = None, 0  # watchdog state (see below) and iterations before it may start again
+    stalled = False
     success, message, stuck = False, f"no convergence within {max_iter} iterations", None
 
     def factorizations():
@@ -152,17 +154,21 @@ def kkt_newton(
         if max_time is not None and time.perf_counter() - t_start > max_time:
             message = f"time limit of {max_time:g} s reached after {it} iterations"
             break
-        if _stalled(merits, noise.merit(f, nu), [h["violation"] for h in stats.history],
-                    [h["optimality"] for h in stats.history]):
-            viol_floor, opt_floor = _precision_floor(problem, x, lam, g, c, m, stats)
-            if viol <= max(tol_constraint, 100 * viol_floor) and opt <= max(tol_optimality * scale, 100 * opt_floor):
+        if watch is None and _stalled(merits, noise.merit(f, nu), [h["violation"] for h in stats.history],
+                                      [h["optimality"] for h in stats.history]):
+            _, x_b, _, g_b, c_b, _, lam_b, viol_b, opt_b = best
+            viol_floor, opt_floor = _precision_floor(problem, x_b, lam_b, g_b, c_b, m, stats)
+            if viol_b <= max(tol_constraint, 100 * viol_floor) and opt_b <= max(tol_optimality * scale,
+                                                                                100 * opt_floor):
                 success = True
-                message = (f"converged to the precision floor in {it} iterations (max |c| = {viol:.2e}, "
-                           f"max |grad L| = {opt:.2e}; rounding alone moves them by {viol_floor:.1e} and "
+                message = (f"converged to the precision floor in {it} iterations (max |c| = {viol_b:.2e}, "
+                           f"max |grad L| = {opt_b:.2e}; rounding alone moves them by {viol_floor:.1e} and "
                            f"{opt_floor:.1e})")
+                _, x, f, g, c, J, lam, viol, opt = best
             else:
                 stuck = (f"no progress for {_STALL_WINDOW} iterations above the precision floor "
                          f"(rounding level {viol_floor:.1e} for |c|, {opt_floor:.1e} for |grad L|)")
+                stalled = True
             break
         stats.n_iterations += 1
 
@@ -176,7 +182,7 @@ def kkt_newton(
                 spd.ordering = nested_dissection_order(system.pattern(H, HC, Jm),
                                                        getattr(problem, "dof_groups", None))
         system.new_iterate(Jm)
-        accepted = None
+        accepted, newton = None, None
         for attempt in range(1 + _MAX_RECOVERY):
             # attempt 0: the Newton step; later attempts: a larger shift (shorter, more gradient-like steps,
             # as a shrinking trust region would give) after a failed line search.
@@ -190,11 +196,31 @@ def kkt_newton(
             # l1 merit: penalty above the multipliers' size makes dx a descent direction.
             lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
             nu = max(nu, 1.1 * lam_size + 1e-8)
+            if attempt == 0:
+                newton = (x + dx, lam_new, float(g @ dx) - nu * float(np.abs(c).sum()))
+                if watch is not None:  # watchdog: full Newton steps, judged against the saved point later
+                    accepted = (newton[0], 1.0)
+                    break
             accepted = _line_search(problem, x, f, g, c, J, dx, nu, noise, m, stats, factor, rho)
             if accepted is not None:
                 break
             if factorizations() >= max_factorizations:
                 break
+        if watch is None and m and watchdog_pause == 0 and newton is not None and (
+                accepted is None or accepted[1] < 1.0):
+            # The merit function rejected or cut the Newton step. Near a solution that is often the Maratos
+            # effect (or a merit too coarse for the step), not a bad step: take it anyway and check within
+            # _WATCHDOG steps that the merit has fallen below the saved point's; otherwise return there and
+            # take the cut step (Chamberlain, Powell, Lemarechal, Pedersen 1982). Seen membrane-dominated:
+            # step lengths of 2e-4 for 20 iterations, where full steps converge in four.
+            watch = {"state": (x, f, g, H, c, J, lam), "fallback": accepted, "lam_fallback": lam_new,
+                     "f0": f, "c1": float(np.abs(c).sum()), "slope": newton[2], "left": _WATCHDOG,
+                     "residuals": (viol, opt)}
+            accepted = (newton[0], 1.0)
+            lam_new = newton[1]
+        elif watch is not None and newton is not None and accepted is not None:
+            lam_new = newton[1]
+        watchdog_pause = max(watchdog_pause - 1, 0)
         if accepted is None and m and viol > tol_constraint:
             accepted = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats)
             if accepted is not None:
@@ -206,21 +232,41 @@ def kkt_newton(
                 stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
             break
         x_new, alpha = accepted
-        f, g, H = problem.objective(x_new, 2)
-        stats.n_function_evaluations += 1
-        stats.n_hessian_evaluations += 1
+        state = _evaluate(problem, x_new, m, stats, projector)
+        if watch is not None:
+            phi_new = state[1] + nu * float(np.abs(state[4]).sum()) if np.isfinite(state[1]) else np.inf
+            phi_saved = watch["f0"] + nu * watch["c1"]
+            improved = np.isfinite(phi_new) and _kkt_residuals(state, m) <= watch["residuals"]
+            if phi_new <= phi_saved + 1e-4 * watch["slope"] + noise.merit(watch["f0"], nu) or improved:
+                watch = None  # the detour paid off: a lower merit, or both KKT residuals below the saved ones
+            else:
+                watch["left"] -= 1
+                if watch["left"] <= 0 or not np.isfinite(phi_new):
+                    x, f, g, H, c, J, lam = watch["state"]
+                    fallback, lam_new = watch["fallback"], watch["lam_fallback"]
+                    watch, watchdog_pause = None, _WATCHDOG
+                    if m:
+                        projector.update(J)
+                    if fallback is None:
+                        fallback = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats) \
+                            if m and viol > tol_constraint else None
+                        lam_new = lam
+                    if fallback is None:
+                        stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
+                        break
+                    x_new, alpha = fallback
+                    state = _evaluate(problem, x_new, m, stats, projector)
+        lam_old = lam
+        x, f, g, H, c, J = state[:6]
         if m:
-            c, J = problem.constraints(x_new, 1)
-            projector.update(J)
             # The multipliers of the full step are as valid an estimate as the damped ones; keep the better.
-            lam_damped = lam + alpha * (lam_new - lam)
+            lam_damped = lam_old + alpha * (lam_new - lam_old)
             lam = min((lam_damped, lam_new), key=lambda v: float(np.abs(g - J.T @ v).max(initial=0.0)))
-        x = x_new
 
     if stuck is not None:
         error, x, f, g, c, J, lam, viol, opt = best
         message = stuck
-        if fallback and m:
+        if fallback and m and not stalled:  # a stall is where the augmented Lagrangian stalls too
             return _hand_over(problem, x, lam, stuck, stats, spd, projector, t_start, tol_constraint,
                               tol_optimality * scale / max(float(np.abs(g - J.T @ lam).max(initial=0.0)), 1e-300),
                               max_iter, max_time, spd_backend, callback, warn, best)
@@ -242,6 +288,35 @@ def kkt_newton(
 _EPS = np.finfo(np.float64).eps
 _STALL_WINDOW = 8  # iterations without progress (beyond rounding) before the iteration counts as stalled
 _MAX_RECOVERY = 3  # larger shifts tried after a failed line search before other remedies
+_WATCHDOG = 4  # full Newton steps allowed before the merit must have fallen below the saved point
+
+
+def _kkt_residuals(state, m):
+    """``(max |c|, max |grad L|)`` at an evaluated state with least-squares multipliers of its own."""
+    x, f, g, H, c, J = state
+    viol = float(np.abs(c).max(initial=0.0))
+    if not m:
+        return viol, float(np.abs(g).max(initial=0.0))
+    from scipy.sparse.linalg import lsqr
+
+    lam = lsqr(J.T, g, atol=1e-14, btol=1e-14, iter_lim=200)[0]
+    return viol, float(np.abs(g - J.T @ lam).max(initial=0.0))
+
+
+def _evaluate(problem, x, m, stats, projector):
+    """``(x, f, g, H, c, J)`` at ``x`` (``f = inf`` and the rest None where the objective is not finite);
+    updates the multiplier projector to the new ``J``."""
+    f, g, H = problem.objective(x, 2)
+    stats.n_function_evaluations += 1
+    stats.n_hessian_evaluations += 1
+    if not np.isfinite(f):
+        return x, np.inf, None, None, None, None
+    if m:
+        c, J = problem.constraints(x, 1)
+        projector.update(J)
+    else:
+        c, J = np.zeros(0), sp.csr_matrix((0, len(x)))
+    return x, f, g, H, c, J
 
 
 class _Noise:
