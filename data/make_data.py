@@ -28,49 +28,11 @@ from nric import shapes  # noqa: E402
 from nric.io import save_mesh, validate_mesh  # noqa: E402
 
 
-def closed_bar(n_across: int = 3, n_along: int = 12, width: float = 0.25, length: float = 1.0):
-    """Closed box ``width x width x length`` along z, centred on the z axis, its six sides split into cells.
-
-    Every side is a :func:`nric.shapes.grid` laid on the box with its ``(u, v)`` axes chosen so that
-    ``u x v`` points outwards; vertices shared by neighbouring sides are merged by their integer lattice
-    coordinates, so the surface is closed and consistently oriented.
-
-    Returns
-    -------
-    V : (n_vertices, 3) float64 array
-    F : (n_faces, 3) int64 array
-    """
-    a, c = n_across, n_along
-    # (u axis, v axis, fixed axis, fixed value) per side, with u x v = outward normal.
-    sides = [
-        (2, 1, 0, 0), (1, 2, 0, a),  # x = 0 (normal -x), x = a (+x)
-        (0, 2, 1, 0), (2, 0, 1, a),  # y = 0 (-y), y = a (+y)
-        (1, 0, 2, 0), (0, 1, 2, c),  # z = 0 (-z), z = c (+z)
-    ]
-    extent = np.array([a, a, c])
-    lattice, faces, offset = [], [], 0
-    for u, v, fixed, value in sides:  # six sides, not a loop over mesh elements
-        Vg, Fg = shapes.grid(int(extent[u]), int(extent[v]), width=float(extent[u]), height=float(extent[v]))
-        P = np.zeros((len(Vg), 3), np.int64)
-        P[:, u] = np.rint(Vg[:, 0])
-        P[:, v] = np.rint(Vg[:, 1])
-        P[:, fixed] = value
-        lattice.append(P)
-        faces.append(Fg + offset)
-        offset += len(Vg)
-    lattice = np.concatenate(lattice)
-    unique, inverse = np.unique(lattice, axis=0, return_inverse=True)
-    F = inverse.ravel()[np.concatenate(faces)].astype(np.int64)
-    scale = np.array([width / a, width / a, length / c])
-    V = unique * scale - np.array([width / 2, width / 2, 0.0])
-    return V.astype(np.float64), F
-
-
 def mesh_sets() -> dict:
     """``{folder: {file name: (V, F)}}`` of every shipped mesh."""
     V_plate, F_plate = shapes.grid(10, 10)
     V_cyl, F_cyl = shapes.cylinder(16, 8, radius=0.25, length=2.0)
-    V_bar, F_bar = closed_bar()
+    V_bar, F_bar = shapes.closed_bar()
     return {
         "plate": {
             "plate_rolledA.ply": (shapes.roll(V_plate, 0.25, axis=0), F_plate),

@@ -85,9 +85,10 @@ class InterpolationResult:
     history: list = field(default_factory=list)
 
     def report(self) -> dict:
-        """Plain-JSON summary (the CLI's report file)."""
+        """Plain-JSON summary (the CLI's report file); a value that is not finite is written as ``null``
+        (JSON has no NaN or Infinity; the message says why it is missing)."""
         n_edges = self.z.shape[1] // 2
-        return {
+        return _finite_or_null({
             "method": self.method,
             "solver": self.solver,
             "n_steps": self.n_steps,
@@ -107,7 +108,17 @@ class InterpolationResult:
             "settings": self.settings,
             "history": [{k: float(v) if k != "iteration" else int(v) for k, v in h.items()
                          if k in _HISTORY_KEYS} for h in self.history],
-        }
+        })
+
+
+def _finite_or_null(value):
+    if isinstance(value, dict):
+        return {k: _finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_null(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
 
 
 _HISTORY_KEYS = ("iteration", "f", "violation", "optimality", "time")
@@ -408,6 +419,11 @@ def interpolate(
     with torch.no_grad():
         w = energy.value(Zf[:-1], Zf[1:], check=False).numpy()
         parts = energy.terms(Zf[:-1], Zf[1:], check=False)
+    if not np.all(np.isfinite(w)):
+        bad = int(np.flatnonzero(~np.isfinite(w))[0])
+        success = False
+        message += (f"; the energy of the written frames is not finite (step {bad} -> {bad + 1}: a triangle "
+                    "collapsed or turned over)")
     history = [] if sres is None else list(sres.stats.history)
     if sres2 is not None:
         offset = history[-1]["iteration"] + 1 if history else 0
@@ -477,6 +493,10 @@ def _reconstruct_path(Z, topo, A, B, force_lsq=False, integrable_tol=1e-8):
         else:
             rec = reconstruct(zk, topo, method="least_squares", V0=V_prev, like=A)
             ok = ok and bool(rec.success)
-        V_prev = np.asarray(rec.V, np.float64)
+        V_k = np.asarray(rec.V, np.float64)
+        if not np.all(np.isfinite(V_k)):
+            # Never write NaN: keep the previous shape (the message says the reconstruction failed).
+            V_k, ok = V_prev.copy(), False
+        V_prev = V_k
         frames[k] = V_prev
     return place_frames(frames, A, B, topo), ok

@@ -17,8 +17,8 @@ integrability alone); above about 10 the optimiser can lower the bending energy 
 inner shapes, whose areas weight the bending term (bending-dominated: the path degenerates). Runs outside
 ``VALIDATED_BENDING_RATIOS`` get a warning.
 
-The **default bending weight** is the paper's 1e-3 for meshes of about unit size — a bounding-box diagonal of
-A and B together within ``UNIT_SIZE`` (0.25 to 8; the paper's examples span 1.1 to 5.1), so its reference
+The **default bending weight** is the paper's 1e-3 for meshes of about unit size — a mean bounding-box
+diagonal of A and B within ``UNIT_SIZE`` (0.25 to 8; the paper's examples span 1.1 to 5.1), so its reference
 energies hold — and scales with the squared diagonal outside that band, so the same shape stored in
 millimetres, metres or micrometres gets the same interpolation (its bending ratio stays that of the band's
 edge). ``bending_ratio=`` in :func:`nric.geodesic.interpolate` (``--bending-ratio``) sets the regime directly.
@@ -60,8 +60,12 @@ def mean_edge_length(V, edges) -> float:
 
 
 def default_bending_weight(A, B=None) -> float:
-    """The paper's 1e-3 for meshes of about unit size, scaled with the squared size outside ``UNIT_SIZE``."""
-    diagonal = bounding_box_diagonal(A) if B is None else bounding_box_diagonal(A, B)
+    """The paper's 1e-3 for meshes of about unit size, scaled with the squared size outside ``UNIT_SIZE``.
+
+    The size is the mean of the bounding-box diagonals of A and B, each taken on its own, so that moving
+    either end rigidly changes nothing.
+    """
+    diagonal = bounding_box_diagonal(A) if B is None else 0.5 * (bounding_box_diagonal(A) + bounding_box_diagonal(B))
     lo, hi = UNIT_SIZE
     if diagonal < lo:
         return PAPER_BENDING_WEIGHT * (diagonal / lo) ** 2

@@ -20,6 +20,8 @@ __all__ = [
     "roll",
     "bend",
     "twist",
+    "closed_bar",
+    "fold",
     "capsule",
     "bend_limb",
     "scan_patch",
@@ -299,3 +301,58 @@ def jitter(V, amount: float = 0.01, seed: int = 0, F=None):
     else:
         scale = np.linalg.norm(V.max(0) - V.min(0))
     return V + amount * scale * rng.standard_normal(V.shape)
+
+
+def closed_bar(n_across: int = 3, n_along: int = 12, width: float = 0.25, length: float = 1.0):
+    """Closed box ``width x width x length`` along z, centred on the z axis, its six sides split into cells.
+
+    Every side is a :func:`grid` laid on the box with its ``(u, v)`` axes chosen so that
+    ``u x v`` points outwards; vertices shared by neighbouring sides are merged by their integer lattice
+    coordinates, so the surface is closed and consistently oriented.
+
+    Returns
+    -------
+    V : (n_vertices, 3) float64 array
+    F : (n_faces, 3) int64 array
+    """
+    a, c = n_across, n_along
+    # (u axis, v axis, fixed axis, fixed value) per side, with u x v = outward normal.
+    sides = [
+        (2, 1, 0, 0), (1, 2, 0, a),  # x = 0 (normal -x), x = a (+x)
+        (0, 2, 1, 0), (2, 0, 1, a),  # y = 0 (-y), y = a (+y)
+        (1, 0, 2, 0), (0, 1, 2, c),  # z = 0 (-z), z = c (+z)
+    ]
+    extent = np.array([a, a, c])
+    lattice, faces, offset = [], [], 0
+    for u, v, fixed, value in sides:  # six sides, not a loop over mesh elements
+        Vg, Fg = grid(int(extent[u]), int(extent[v]), width=float(extent[u]), height=float(extent[v]))
+        P = np.zeros((len(Vg), 3), np.int64)
+        P[:, u] = np.rint(Vg[:, 0])
+        P[:, v] = np.rint(Vg[:, 1])
+        P[:, fixed] = value
+        lattice.append(P)
+        faces.append(Fg + offset)
+        offset += len(Vg)
+    lattice = np.concatenate(lattice)
+    unique, inverse = np.unique(lattice, axis=0, return_inverse=True)
+    F = inverse.ravel()[np.concatenate(faces)].astype(np.int64)
+    scale = np.array([width / a, width / a, length / c])
+    V = unique * scale - np.array([width / 2, width / 2, 0.0])
+    return V.astype(np.float64), F
+
+
+def fold(V, angle: float, at: float = 0.5, axis: int = 0, normal: int = 2):
+    """Fold a shape along the plane ``V[:, axis] == at``: the part beyond it turns by ``angle`` about that line.
+
+    The crease is sharp (isometric): edges on the crease line get a dihedral angle of ``angle``, so
+    ``angle`` near ``pi`` folds a sheet almost flat onto itself.
+    """
+    V = np.asarray(V, float)
+    out = V.copy()
+    s = V[:, axis] - at
+    h = V[:, normal]
+    beyond = s > 0
+    c, sn = np.cos(angle), np.sin(angle)
+    out[beyond, axis] = at + c * s[beyond] - sn * h[beyond]
+    out[beyond, normal] = sn * s[beyond] + c * h[beyond]
+    return out

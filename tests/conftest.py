@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -122,3 +123,21 @@ def tol():
 def procedural_mesh(request):
     V, F = procedural_meshes()[request.param]
     return request.param, np.asarray(V, float), np.asarray(F, np.int64)
+
+
+def pytest_terminal_summary(terminalreporter):
+    """The stress suite's outcome table (tests/stress), when stress cases ran."""
+    module = sys.modules.get("test_stress")
+    rows = getattr(module, "STRESS_ROWS", None)
+    if not rows:
+        return
+    write = terminalreporter.write_line
+    write("")
+    write("stress outcomes (nric interpolate, written frames re-checked):")
+    write(f"{'case':<42} {'verts':>6} {'K':>3} {'ok':>3} {'it':>4} {'fact':>5} {'time s':>8} {'max|G|':>8} "
+          f"{'ratio':>8} {'E check':>8}  message")
+    for r in rows:
+        check = f"{r['energy_check']:.1e}" if "energy_check" in r else "-"
+        write(f"{r['case']:<42} {r['n_vertices']:>6} {r['K']:>3} {'yes' if r['success'] else 'no':>3} "
+              f"{r['iterations']:>4} {r['factorizations']:>5} {r['time_s']:>8.2f} {r['max_G']:>8.1e} "
+              f"{r['bending_ratio']:>8.2g} {check:>8}  {r['message'][:70]}")
