@@ -461,6 +461,16 @@ def interpolate(
 
 
 def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time=None, start_only=False):
+    from .optim.problem import NUMERICAL_ERRORS, failed_result
+
+    try:
+        return _run_solver_unguarded(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time,
+                                     start_only)
+    except NUMERICAL_ERRORS as exc:
+        return failed_result(x0, problem.objective(x0, 0), problem.m, exc)
+
+
+def _run_solver_unguarded(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time, start_only):
     from .optim import augmented_lagrangian, kkt_newton
 
     run, iteration_limit = ((kkt_newton, "max_iter") if solver == "kkt" else (augmented_lagrangian, "max_outer"))

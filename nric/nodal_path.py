@@ -114,5 +114,10 @@ def solve_nodal_geodesic(topo: Topology, A, B, n_steps: int, *, bending_weight=1
                            stats=SolverStats())
         return problem.positions(res.x), res
     x0 = problem.x_from_path(inner.reshape(K - 1, -1))
-    res = kkt_newton(problem, x0, spd_backend=spd_backend, callback=callback, warn=False, **kwargs)
+    from .optim.problem import NUMERICAL_ERRORS, failed_result
+
+    try:
+        res = kkt_newton(problem, x0, spd_backend=spd_backend, callback=callback, warn=False, **kwargs)
+    except NUMERICAL_ERRORS as exc:
+        res = failed_result(x0, problem.objective(x0, 0), 0, exc)
     return problem.positions(res.x), res

@@ -22,9 +22,15 @@ SHARED_DATA = Path(os.environ.get("NRIC_SHARED_DATA", REPO.parent / "shared" / "
 TOL = SimpleNamespace(
     fd_rel=1e-6,  # closed form vs central finite differences, relative
     autograd=1e-10,  # closed form vs plain torch autograd, relative
-    roundtrip_frames=1e-9,  # frames reconstruction, times bounding-box diagonal
-    roundtrip_lsq=1e-8,  # least-squares reconstruction, times bounding-box diagonal
-    integrability=1e-10,  # max |G(to_nric(V))|
+    # Frames reconstruction, times the bounding-box diagonal: rounding grows with the depth of the dual spanning
+    # tree (measured at most 7e-15 on every mesh here; 1e-12 leaves a factor 100 for deeper trees and other CPUs).
+    roundtrip_frames=1e-12,
+    # Least squares, times the diagonal: the Gauss-Newton solver stops once its step is below 1e-10 x diagonal,
+    # so its error is bounded by a few such steps (measured at most 7e-13).
+    roundtrip_lsq=1e-9,
+    # max |G(to_nric(V))|: products of unit quaternions along a ring, a few eps per factor (measured at most
+    # 2.2e-15 for valences up to 12; 1e-13 covers valence ~100 and other rounding).
+    integrability=1e-13,
 )
 
 # (folder, files) groups in correspondence within the shared data.

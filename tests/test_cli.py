@@ -167,16 +167,6 @@ def test_encode_writes_lengths_dihedrals_edges_faces(capsys, torus_file, tmp_pat
     assert [p.name for p in out_path.parent.iterdir()] == ["z.npz"]  # no temporary left behind
 
 
-def _reconstruct_available():
-    try:
-        import nric.reconstruct  # noqa: F401
-    except ImportError as exc:
-        return str(exc)
-    return None
-
-
-@pytest.mark.skipif(_reconstruct_available() is not None,
-                    reason=f"nric.reconstruct cannot be imported yet: {_reconstruct_available()}")
 @pytest.mark.parametrize("method,tol", [("frames", TOL.roundtrip_frames), ("least-squares", TOL.roundtrip_lsq)])
 @pytest.mark.parametrize("mesh", ["plate", "torus"])
 def test_encode_decode_round_trip(capsys, tmp_path, torus_file, mesh, method, tol):

@@ -19,6 +19,18 @@ PLATE121_REFERENCE_ENERGY = 0.2718129
 
 
 @pytest.fixture(scope="module")
+def plate():
+    """The project's own rolled plates (data/plate): for tests that only need a small pair."""
+    from conftest import REPO
+
+    from nric.io import load_mesh
+
+    A, F = load_mesh(REPO / "data" / "plate" / "plate_rolledA.ply")
+    B, _ = load_mesh(REPO / "data" / "plate" / "plate_rolledB.ply")
+    return A, B, F
+
+
+@pytest.fixture(scope="module")
 def plate121():
     A, F = load_shared("plate/plate121_rolledA.ply")
     B, _ = load_shared("plate/plate121_rolledB.ply")
@@ -54,8 +66,8 @@ def test_kkt_needs_fewer_factorizations_than_augmented_lagrangian(plate121):
     assert kkt.path_energy == pytest.approx(al.path_energy, rel=1e-8)
 
 
-def test_ends_exact_and_no_frame_jumps(plate121):
-    A, B, F = plate121
+def test_ends_exact_and_no_frame_jumps(plate):
+    A, B, F = plate
     res = interpolate(A, B, F, 8)
     assert np.array_equal(res.vertices[0], A) and np.array_equal(res.vertices[-1], B)
     steps = np.linalg.norm(np.diff(res.vertices, axis=0), axis=2).max(axis=1)
@@ -93,11 +105,13 @@ def test_geodesic_below_linear_and_equal_to_nodal(path_a, path_b, n_steps):
     nod = interpolate(A, B, F, n_steps, method="nodal", start="least-squares")
     assert geo.success and nod.success, (geo.message, nod.message)
     assert geo.path_energy <= lin.path_energy * (1 + 1e-12)
-    assert abs(geo.path_energy - nod.path_energy) <= 1e-5 * geo.path_energy
+    # Measured: energies agree to 2e-14, shapes to 2e-8 x diagonal (both solvers stop at relative optimality
+    # 1e-8; the shapes are as well determined as the problem's conditioning allows).
+    assert abs(geo.path_energy - nod.path_energy) <= 1e-10 * geo.path_energy
     diag = bbox_diagonal(np.concatenate([A, B]))
     for k in range(1, n_steps):
         X = _rigidly_aligned(nod.vertices[k], geo.vertices[k])
-        assert np.abs(X - geo.vertices[k]).max() <= 1e-3 * diag, k
+        assert np.abs(X - geo.vertices[k]).max() <= 1e-6 * diag, k
 
 
 def _rigidly_aligned(X, Y):
@@ -135,21 +149,21 @@ def test_mesh_without_interior_vertices_is_unconstrained():
     assert np.array_equal(res.vertices[-1], B)
 
 
-def test_one_step_returns_the_ends(plate121):
-    A, B, F = plate121
+def test_one_step_returns_the_ends(plate):
+    A, B, F = plate
     res = interpolate(A, B, F, 1)
     assert res.vertices.shape == (2, len(A), 3) and res.iterations == 0 and res.success
     assert np.array_equal(res.vertices[0], A) and np.array_equal(res.vertices[1], B)
 
 
-def test_identical_ends_give_zero_energy(plate121):
-    A, _, F = plate121
+def test_identical_ends_give_zero_energy(plate):
+    A, _, F = plate
     res = interpolate(A, A, F, 3)
     assert res.success and res.path_energy == pytest.approx(0.0, abs=1e-13)  # rounding of the output meshes
 
 
-def test_start_paths(plate121):
-    A, B, F = plate121
+def test_start_paths(plate):
+    A, B, F = plate
     topo = Topology.from_faces(F)
     zA, zB = to_nric(A, topo), to_nric(B, topo)
     half = start_path(zA, zB, 5, "half")
@@ -164,15 +178,15 @@ def test_start_paths(plate121):
         start_path(zA, zB, 4, "zigzag")
 
 
-def test_not_converged_is_reported(plate121):
-    A, B, F = plate121
+def test_not_converged_is_reported(plate):
+    A, B, F = plate
     with pytest.warns(ConvergenceWarning):
         res = interpolate(A, B, F, 6, max_iter=1)
     assert not res.success and "iterations" in res.message
 
 
-def test_bad_input(plate121):
-    A, B, F = plate121
+def test_bad_input(plate):
+    A, B, F = plate
     with pytest.raises(ValueError, match="n_steps"):
         interpolate(A, B, F, 0)
     with pytest.raises(ValueError, match="method"):
@@ -205,8 +219,8 @@ def test_mismatched_shared_meshes_are_refused():
         interpolate(A, B, FA, 2)
 
 
-def test_report_has_the_documented_keys(plate121):
-    A, B, F = plate121
+def test_report_has_the_documented_keys(plate):
+    A, B, F = plate
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         rep = interpolate(A, B, F, 3).report()

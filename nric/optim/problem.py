@@ -21,7 +21,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["SolverResult", "SolverStats"]
+__all__ = ["SolverResult", "SolverStats", "NUMERICAL_ERRORS", "failed_result"]
+
+# Numerical failures deep inside a solve (a factorisation of non-finite values, an overflow) end as a
+# success=False result at the public entry points, never as one of these escaping them.
+NUMERICAL_ERRORS = (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError)
 
 
 @dataclass
@@ -69,3 +73,11 @@ class SolverResult:
     @property
     def nit(self) -> int:
         return self.stats.n_iterations
+
+
+def failed_result(x0, fun, m, exc) -> SolverResult:
+    """A ``success=False`` result at the start point for a solve that raised one of ``NUMERICAL_ERRORS``."""
+    return SolverResult(x=np.array(x0, np.float64), fun=float(fun), lam=np.zeros(m) if m else None,
+                        constraint_violation=float("inf"), optimality=float("inf"), success=False,
+                        message=f"the solver failed with a numerical error ({type(exc).__name__}: {exc})",
+                        stats=SolverStats())

@@ -634,7 +634,13 @@ class _MultiplierProjector:
     def update(self, J):
         JJt = (J @ J.T).tocsr()
         d = max(float(JJt.diagonal().mean()), 1e-300)
-        self.factor = self.spd.factorize(JJt + _MULTIPLIER_DAMPING * d * sp.identity(JJt.shape[0], format="csr"))
+        try:
+            self.factor = self.spd.factorize(JJt + _MULTIPLIER_DAMPING * d * sp.identity(JJt.shape[0], format="csr"))
+        except NotPositiveDefiniteError:
+            # Only a non-finite J fails here (the damping makes the matrix SPD otherwise); the previous
+            # factor still gives sensible damped multipliers, and the line search rejects such points anyway.
+            if self.factor is None:
+                raise NRICError("kkt_newton: the constraint Jacobian is not finite at the start point x0") from None
 
     def least_squares(self, J, g):
         """``argmin |J^T lam - g|`` of minimum norm."""
