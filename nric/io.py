@@ -316,6 +316,8 @@ def _read_ply(path: Path, name: str):
         )
     if counts["face"] == 0:
         raise MeshValidationError(f"{name}: expected at least one face, the PLY header declares none")
+    if counts["vertex"] == 0:
+        raise MeshValidationError(f"{name}: expected vertices, the PLY header declares none")
     if fmt == "ascii":
         _ply_ascii_check_line_count(data, elements, name)
     try:
@@ -325,14 +327,17 @@ def _read_ply(path: Path, name: str):
             _ply_binary_find_polygon(data, fmt, elements, name)
         raise MeshValidationError(f"{name}: malformed PLY file ({type(exc).__name__}: {exc})") from exc
 
-    vertex_data = raw["vertex"]["data"]
+    try:
+        vertex_data, face_data = raw["vertex"]["data"], raw["face"]["data"]
+    except (KeyError, TypeError) as exc:  # trimesh left an element without data
+        raise MeshValidationError(f"{name}: malformed PLY file (no data for element {exc})") from None
     missing = [axis for axis in "xyz" if axis not in _field_names(vertex_data)]
     if missing:
         raise MeshValidationError(f"{name}: PLY vertices need properties x, y, z; missing {missing}")
     columns = [np.asarray(vertex_data[axis]).reshape(-1) for axis in "xyz"]
     source_dtype = np.result_type(*columns)
     V = np.stack(columns, axis=1).astype(np.float64)  # float32 -> float64 is exact
-    faces = _ply_face_lists(raw["face"]["data"], name)
+    faces = _ply_face_lists(face_data, name)
     _check_count(name, "vertices", counts["vertex"], len(V), "the PLY header")
     _check_count(name, "faces", counts["face"], len(faces), "the PLY header")
     F = _triangles_or_raise(faces, name)
