@@ -179,8 +179,11 @@ def kkt_newton(
         if system is None or not system.matches(H, HC, Jm):
             system = _AugmentedSystem(H, HC, Jm)
             if spd.ordering is None:
-                spd.ordering = nested_dissection_order(system.pattern(H, HC, Jm),
-                                                       getattr(problem, "dof_groups", None))
+                # METIS on the quotient graph of the problem's groups (the length and angle of one edge in one
+                # shape) is cheaper to compute; on the full graph it gives the factor with less fill, which pays
+                # from about 2e4 unknowns on (finger K = 8: 95 -> 65 s; plate121 K = 14: 0.88 -> 1.12 s).
+                groups = getattr(problem, "dof_groups", None) if len(x) < _FULL_ORDERING_SIZE else None
+                spd.ordering = nested_dissection_order(system.pattern(H, HC, Jm), groups)
         system.new_iterate(Jm)
         accepted, newton = None, None
         for attempt in range(1 + _MAX_RECOVERY):
@@ -288,6 +291,7 @@ def kkt_newton(
 _EPS = np.finfo(np.float64).eps
 _STALL_WINDOW = 8  # iterations without progress (beyond rounding) before the iteration counts as stalled
 _MAX_RECOVERY = 3  # larger shifts tried after a failed line search before other remedies
+_FULL_ORDERING_SIZE = 20000  # unknowns from which METIS orders every unknown rather than groups of them
 _WATCHDOG = 4  # full Newton steps allowed before the merit must have fallen below the saved point
 
 
