@@ -1,3 +1,44 @@
-"""nric: shape interpolation and time-discrete geodesics of triangle meshes in NRIC."""
+"""nric: shape interpolation and time-discrete geodesics of triangle meshes in NRIC.
+
+The main verbs are attributes of the package, imported on first use (``import nric`` itself stays cheap: no
+torch, no scipy.sparse until a verb needs them):
+
+Meshes
+    :func:`load_mesh`, :func:`load_meshes`, :func:`save_mesh`, :func:`validate_mesh`, :func:`mesh_quality`,
+    :class:`Topology`
+NRIC and back
+    :func:`to_nric`, :func:`nric_map`, :func:`integrability`, :class:`Integrability`, :func:`reconstruct`
+Energies
+    :func:`shell_energy`, :class:`ShellEnergy`
+Interpolation
+    :func:`interpolate` (returns an :class:`InterpolationResult`), :func:`path_energy`, :func:`bending_ratio`
+Errors and warnings
+    the classes of :mod:`nric.errors`
+"""
 from .errors import *  # noqa: F401,F403
 from .topology import Topology, DualTree, check_same_connectivity  # noqa: F401
+
+_LAZY = {
+    "load_mesh": "io", "load_meshes": "io", "save_mesh": "io", "validate_mesh": "io", "mesh_quality": "io",
+    "to_nric": "coords", "nric_map": "coords",
+    "integrability": "integrability", "Integrability": "integrability",
+    "reconstruct": "reconstruct",
+    "shell_energy": "energies", "ShellEnergy": "energies",
+    "interpolate": "geodesic", "InterpolationResult": "geodesic", "path_energy": "geodesic",
+    "bending_ratio": "regime",
+}
+
+
+def __getattr__(name):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'nric' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_LAZY))

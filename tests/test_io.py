@@ -421,3 +421,18 @@ def test_zero_area_check_scales_with_the_coordinates_not_the_bounding_box():
     exact[k] = 0.5 * (exact[i] + exact[j])
     with pytest.raises(MeshValidationError, match="has zero area"):
         validate_mesh(exact, F, degenerate_rtol=0)
+
+
+def test_top_level_verbs_are_lazy():
+    import subprocess
+    import sys
+
+    code = ("import sys, nric; assert 'torch' not in sys.modules and 'scipy.sparse' not in sys.modules; "
+            "from nric.geodesic import interpolate; from nric.io import load_mesh; "
+            "assert nric.interpolate is interpolate and nric.load_mesh is load_mesh; "
+            "assert 'interpolate' in dir(nric)")
+    subprocess.run([sys.executable, "-c", code], check=True)
+    import nric
+
+    with pytest.raises(AttributeError, match="no attribute 'nonexistent'"):
+        nric.nonexistent  # noqa: B018

@@ -511,3 +511,108 @@ def test_lsn_accepts_newton_steps_below_the_rounding_of_f():
     result = line_search_newton(Offset(10), np.ones(10) + 1e-3, tol=1e-12)
     assert result.success, result.message
     np.testing.assert_allclose(result.x, np.ones(10), rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- KKT-Newton on its own
+class SphereProjection:
+    """``min s/2 |x - a|^2`` over points ``x_i`` in R^3 with ``|x_i|^2 = 1``: ``x_i = sign(s) a_i / |a_i|`` for
+    ``s > 0`` (nearest) and ``-a_i / |a_i|`` for ``s < 0`` (farthest point), multipliers in closed form."""
+
+    def __init__(self, n_points, sign=1.0, seed=0):
+        rng = np.random.default_rng(seed)
+        self.a = rng.uniform(0.5, 2.0, (n_points, 1)) * rng.standard_normal((n_points, 3))
+        self.s, self.n, self.m = float(sign), 3 * n_points, n_points
+
+    def solution(self):
+        unit = self.a / np.linalg.norm(self.a, axis=1, keepdims=True)
+        x = unit if self.s > 0 else -unit
+        # grad f = J^T lam: s (x - a) = 2 lam x  =>  lam = s (1 - a.x) / 2
+        return x.ravel(), self.s * (1.0 - np.einsum("ij,ij->i", self.a, x)) / 2.0
+
+    def objective(self, x, order):
+        d = x - self.a.ravel()
+        f = 0.5 * self.s * float(d @ d)
+        if order == 0:
+            return f
+        if order == 1:
+            return f, self.s * d
+        return f, self.s * d, sp.identity(self.n, format="csr") * self.s
+
+    def constraints(self, x, order):
+        X = x.reshape(-1, 3)
+        c = np.einsum("ij,ij->i", X, X) - 1.0
+        if order == 0:
+            return c
+        rows = np.repeat(np.arange(self.m), 3)
+        return c, sp.csr_matrix((2.0 * x, (rows, np.arange(self.n))), shape=(self.m, self.n))
+
+    def constraint_hessian(self, x, lam):
+        return sp.diags(np.repeat(2.0 * np.asarray(lam), 3), format="csr")
+
+
+def test_kkt_newton_reaches_the_known_solution_and_multipliers():
+    problem = SphereProjection(50)
+    x_star, lam_star = problem.solution()
+    x0 = 1.3 * x_star + 0.2 * np.random.default_rng(1).standard_normal(problem.n)
+    result = kkt_newton(problem, x0)
+    assert result.success, result.message
+    np.testing.assert_allclose(result.x, x_star, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(result.lam, lam_star, rtol=0, atol=1e-10)
+    assert result.nit <= 8 and result.stats.max_shift == 0.0
+    history = result.stats.history
+    assert [h["iteration"] for h in history] == list(range(len(history)))
+    # Quadratic convergence at the end: the violation at least squares (up to a constant).
+    v = [h["violation"] for h in history if h["violation"] > 0]
+    assert v[-1] <= 10 * v[-2] ** 2 or v[-1] <= 1e-14
+
+
+def test_kkt_newton_corrects_inertia_where_the_hessian_is_indefinite():
+    # Farthest point on the sphere, started near the nearest one: H_L is negative definite on the tangent
+    # space there, so the Cholesky of H_L + rho J^T J fails until a shift is added.
+    problem = SphereProjection(20, sign=-1.0, seed=2)
+    x_star, lam_star = problem.solution()
+    x0 = (-x_star + 0.3 * np.random.default_rng(3).standard_normal(problem.n))
+    result = kkt_newton(problem, x0)
+    assert result.success, result.message
+    assert result.stats.max_shift > 0 and result.stats.n_factorizations > result.nit
+    np.testing.assert_allclose(result.x, x_star, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(result.lam, lam_star, rtol=0, atol=1e-8)
+
+
+def test_kkt_newton_line_search_failure_is_reported_with_the_best_iterate():
+    class Cliff(SphereProjection):
+        """Finite only at the start: no step can be accepted."""
+
+        def objective(self, x, order):
+            out = super().objective(x, order)
+            if np.array_equal(x, self.x0):
+                return out
+            return np.inf if order == 0 else (np.inf,) + tuple(out[1:])
+
+    problem = Cliff(5)
+    problem.x0 = x0 = 1.2 * problem.solution()[0]
+    with pytest.warns(ConvergenceWarning, match="line search failed at iteration 0"):
+        result = kkt_newton(problem, x0, fallback=False)
+    assert not result.success and np.array_equal(result.x, x0)
+    assert np.isfinite(result.fun) and result.constraint_violation > 0
+    # With the fallback the augmented Lagrangian takes over from the same point, and says so.
+    quiet = kkt_newton(problem, x0, warn=False)
+    assert not quiet.success and quiet.message.startswith("KKT-Newton: line search failed")
+    assert "augmented Lagrangian" in quiet.message and np.array_equal(quiet.x, x0)
+
+
+def test_kkt_newton_caps_factorizations_and_time():
+    problem = SphereProjection(30, sign=-1.0, seed=4)
+    x0 = -problem.solution()[0] + 0.3
+    capped = kkt_newton(problem, x0, max_factorizations=1, warn=False)
+    assert not capped.success and "factorisation limit of 1" in capped.message
+    timed = kkt_newton(problem, x0, max_time=1e-9, warn=False)
+    assert not timed.success and "time limit" in timed.message and timed.nit <= 1
+
+
+def test_kkt_newton_tells_the_precision_floor_from_a_stall():
+    # Tolerances no machine can reach: the iteration ends at the rounding level and says so.
+    problem = SphereProjection(10)
+    result = kkt_newton(problem, 1.1 * problem.solution()[0], tol_constraint=1e-300, tol_optimality=1e-300)
+    assert result.success and "precision floor" in result.message
+    assert result.constraint_violation <= 1e-14 and result.nit < 30

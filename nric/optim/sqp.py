@@ -216,7 +216,7 @@ def kkt_newton(
             # _WATCHDOG steps that the merit has fallen below the saved point's; otherwise return there and
             # take the cut step (Chamberlain, Powell, Lemarechal, Pedersen 1982). Seen membrane-dominated:
             # step lengths of 2e-4 for 20 iterations, where full steps converge in four.
-            watch = {"state": (x, f, g, H, c, J, lam), "fallback": accepted, "lam_fallback": lam_new,
+            watch = {"state": (x, f, g, H, c, J, lam), "cut_step": accepted, "lam_cut": lam_new,
                      "f0": f, "c1": float(np.abs(c).sum()), "slope": newton[2], "left": _WATCHDOG,
                      "residuals": (viol, opt)}
             accepted = (newton[0], 1.0)
@@ -246,18 +246,18 @@ def kkt_newton(
                 watch["left"] -= 1
                 if watch["left"] <= 0 or not np.isfinite(phi_new):
                     x, f, g, H, c, J, lam = watch["state"]
-                    fallback, lam_new = watch["fallback"], watch["lam_fallback"]
+                    cut_step, lam_new = watch["cut_step"], watch["lam_cut"]
                     watch, watchdog_pause = None, _WATCHDOG
                     if m:
                         projector.update(J)
-                    if fallback is None:
-                        fallback = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats) \
+                    if cut_step is None:
+                        cut_step = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats) \
                             if m and viol > tol_constraint else None
                         lam_new = lam
-                    if fallback is None:
+                    if cut_step is None:
                         stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
                         break
-                    x_new, alpha = fallback
+                    x_new, alpha = cut_step
                     state = _evaluate(problem, x_new, m, stats, projector)
         lam_old = lam
         x, f, g, H, c, J = state[:6]
