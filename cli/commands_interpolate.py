@@ -65,6 +65,21 @@ def add_parsers(subparsers) -> None:
                    help="refuse faces whose smallest height is at most this times the magnitude of their "
                         "coordinates (default: 4 units in the last place of the file's precision; 0: only "
                         "exactly collinear faces)")
+    p.add_argument("--start-from", type=Path, default=None, metavar="DIR",
+                   help="start from the frames of an earlier run (DIR/frame_*.ply, K + 1 of them): a converged "
+                        "path restarts in 0-1 iterations")
+    p.add_argument("--full", action="store_true",
+                   help="solve for every edge; by default edges equal in A and B far from where they differ are "
+                        "held (the buffer grows until the full problem is solved to tolerance)")
+    p.add_argument("--skip-tol", type=float, default=None,
+                   help="edges whose lengths (relative) and angles (radians) differ by at most this count as equal "
+                        "(default: equal to rounding); trades accuracy for time")
+    p.add_argument("--skip-rings", type=int, default=None,
+                   help="hold edges beyond this many vertex rings of the changed ones, without the full-problem "
+                        "check (default: grow the buffer until the check passes)")
+    p.add_argument("--isometric", action="store_true",
+                   help="the isometric geodesic of the reference code: lengths held at A's (A and B must have equal "
+                        "lengths), only the dihedral angles are solved for")
     p.add_argument("--format", choices=("ply", "obj"), default="ply", help="frame file format (ply)")
     p.add_argument("--report", type=Path, default=None, help="report file (default DIR/report.json)")
     p.add_argument("--force", action="store_true", help="replace a non-empty output folder")
@@ -123,6 +138,10 @@ def handle_interpolate(args) -> int:
         raise UserError(f"need finite --mu > 0 and --lambda >= 0; got {args.mu}, {args.lam}")
     if args.max_time is not None and not (math.isfinite(args.max_time) and args.max_time > 0):
         raise UserError(f"--max-time must be a positive number of seconds, got {args.max_time}")
+    if args.skip_tol is not None and not (math.isfinite(args.skip_tol) and args.skip_tol >= 0):
+        raise UserError(f"--skip-tol must be a finite number >= 0, got {args.skip_tol}")
+    if args.skip_rings is not None and args.skip_rings < 0:
+        raise UserError(f"--skip-rings must be >= 0, got {args.skip_rings}")
     if args.tol is not None and not (math.isfinite(args.tol) and args.tol > 0):
         raise UserError(f"--tol must be a positive number, got {args.tol}")
     if args.max_iter is not None and args.max_iter < 1:
@@ -143,16 +162,27 @@ def handle_interpolate(args) -> int:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         check_output_path(args.report, inputs=inputs)
 
+    start = args.start
+    if args.start_from is not None:
+        frames = sorted(Path(args.start_from).glob("frame_*.*")) if Path(args.start_from).is_dir() else []
+        if len(frames) != args.steps + 1:
+            raise UserError(f"--start-from {args.start_from}: expected {args.steps + 1} frame_*.ply/.obj files "
+                            f"(one per shape of -K {args.steps}), found {len(frames)}")
+        from nric.io import load_meshes
+
+        start, F_start = load_meshes(frames)
+        check_same_connectivity(F_a, F_start, len(A), start.shape[1], names=(str(args.mesh_a), str(frames[0])))
     solver = _SOLVERS[args.solver]
     label = args.method if args.method != "geodesic" else f"geodesic/{solver}"
     progress = _Progress(not args.no_progress and log.getEffectiveLevel() <= logging.INFO, label)
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            result = interpolate(A, B, F_a, args.steps, method=args.method, solver=solver, start=args.start,
+            result = interpolate(A, B, F_a, args.steps, method=args.method, solver=solver, start=start,
                                  bending_weight=args.bending_weight, bending_ratio=args.bending_ratio, mu=args.mu,
                                  lam=args.lam, tol=args.tol, max_iter=args.max_iter, max_time=args.max_time,
-                                 progress=progress)
+                                 progress=progress, skip=not args.full, skip_tol=args.skip_tol,
+                                 skip_rings=args.skip_rings, isometric=args.isometric)
     finally:
         progress.close()
     for w in caught:  # the failure is reported below; other warnings go to the log

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .coords import to_nric
-from .errors import ConvergenceWarning, MeshValidationError
+from .errors import ConvergenceWarning, MeshValidationError, NRICError
 from .topology import Topology, check_same_connectivity
 
 __all__ = ["interpolate", "InterpolationResult", "start_path", "place_frames", "path_energy"]
@@ -149,7 +149,7 @@ def start_path(z_start, z_end, n_steps: int, kind: str = "linear", *, topo=None,
         return Z
     if kind == "least-squares":
         if topo is None or V_start is None:
-            raise ValueError("start 'least-squares' needs topo and V_start")
+            raise NRICError("start 'least-squares' needs topo and V_start")
         from .reconstruct import reconstruct
 
         Z = (1 - t) * z_start + t * z_end
@@ -159,7 +159,7 @@ def start_path(z_start, z_end, n_steps: int, kind: str = "linear", *, topo=None,
             V_prev = np.asarray(rec.V)
             Z[k] = to_nric(V_prev, topo)
         return Z
-    raise ValueError(f"start must be one of {STARTS}, got {kind!r}")
+    raise NRICError(f"start must be one of {STARTS}, got {kind!r}")
 
 
 def _kabsch(X, Y, weights=None):
@@ -245,6 +245,10 @@ def interpolate(
     progress=None,
     bending_ratio: float | None = None,
     max_time: float | None = None,
+    skip: bool = True,
+    skip_tol: float | None = None,
+    skip_rings: int | None = None,
+    isometric: bool = False,
 ) -> InterpolationResult:
     """Interpolate mesh A to mesh B (same faces ``F``) by ``n_steps`` segments.
 
@@ -258,10 +262,11 @@ def interpolate(
     method : {"geodesic", "linear", "nodal"}
     solver : {"kkt", "augmented-lagrangian"}
         For ``method="geodesic"``. ``"kkt"`` also solves the nodal problem (as unconstrained Newton).
-    start : {"linear", "half", "least-squares"}
+    start : {"linear", "half", "least-squares"} or (n_steps + 1, n_vertices, 3) array
         Initial path for the geodesic solvers: linear blend (of NRIC for ``"geodesic"``, of positions for
-        ``"nodal"``), the reference code's half/half start, or the linear NRIC blend reconstructed by least
-        squares (for ``"nodal"`` too: a start that keeps large rotations intact).
+        ``"nodal"``), the reference code's half/half start, the linear NRIC blend reconstructed by least
+        squares (for ``"nodal"`` too: a start that keeps large rotations intact), or the frames of a path (a
+        converged one restarts in 0-1 iterations).
     bending_weight, mu, lam : float
         Energy parameters (Sassen et al. 2020, Sec. 5): ``W = W_mem(mu, lam) + bending_weight * W_bend``.
         Default bending weight: the paper's 1e-3 for meshes of about unit size, scaled with the squared size
@@ -275,6 +280,19 @@ def interpolate(
     max_iter : int, optional
     max_time : float, optional
         Wall-clock limit of the solver in seconds (it then stops with ``success=False``).
+    skip : bool
+        Solve only where the ends differ (:mod:`nric.region`): edges that are equal in A and B (to rounding, or
+        within ``skip_tol``) beyond ``skip_rings`` vertex rings of the changed ones are held at their common
+        value (``method="geodesic"``). Identical ends, or ends that differ by a rigid motion, need no solve.
+        ``False`` solves for everything (``--full``).
+    skip_tol : float, optional
+        Edges whose lengths agree to ``skip_tol`` (relative) and angles to ``skip_tol`` (radians) count as
+        unchanged (default: to rounding). Trades accuracy for time.
+    skip_rings : int, optional
+        Width of the buffer around the changed edges (default :data:`nric.region.DEFAULT_RINGS`).
+    isometric : bool
+        The reference implementation's isometric geodesic: every length held at its value in A (the ends must
+        have equal lengths to 1e-6 relative), optimised over the dihedral angles only.
     spd_backend : {"auto", "cvxopt", "cholespy", "superlu"}
         Sparse Cholesky used by the solvers (see :class:`nric.linalg.SPDSolver`).
     progress : callable(dict), optional
@@ -288,22 +306,32 @@ def interpolate(
 
     t0 = time.perf_counter()
     if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        raise NRICError(f"method must be one of {METHODS}, got {method!r}")
     if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+        raise NRICError(f"solver must be one of {SOLVERS}, got {solver!r}")
     if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
-        raise ValueError(f"n_steps must be an integer >= 1, got {n_steps!r}")
+        raise NRICError(f"n_steps must be an integer >= 1, got {n_steps!r}")
     n_steps = int(n_steps)
     if not all(np.isfinite([mu, lam])) or mu <= 0 or lam < 0:
-        raise ValueError(f"need finite mu > 0, lam >= 0; got {mu}, {lam}")
+        raise NRICError(f"need finite mu > 0, lam >= 0; got {mu}, {lam}")
     if max_time is not None and not (np.isfinite(max_time) and max_time > 0):
-        raise ValueError(f"max_time must be a positive number of seconds, got {max_time!r}")
+        raise NRICError(f"max_time must be a positive number of seconds, got {max_time!r}")
     if tol is not None and not (np.isfinite(tol) and tol > 0):
-        raise ValueError(f"tol must be a positive number, got {tol!r}")
+        raise NRICError(f"tol must be a positive number, got {tol!r}")
     if max_iter is not None and (isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1):
-        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-    if start not in STARTS:
-        raise ValueError(f"start must be one of {STARTS}, got {start!r}")
+        raise NRICError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+    start_frames = None
+    if isinstance(start, str):
+        if start not in STARTS:
+            raise NRICError(f"start must be one of {STARTS} or an array of frames, got {start!r}")
+    else:
+        start_frames = np.asarray(start, np.float64)
+        if start_frames.shape != (n_steps + 1, np.shape(A)[0], 3) or not np.all(np.isfinite(start_frames)):
+            raise NRICError(f"start: expected {STARTS} or finite frames of shape {(n_steps + 1, np.shape(A)[0], 3)}, "
+                             f"got an array of shape {start_frames.shape}")
+        start = "frames"
+    if isometric and method != "geodesic":
+        raise NRICError(f"isometric=True applies to method='geodesic' only, got method={method!r}")
     if method != "geodesic" and solver != "kkt":
         warnings.warn(f"interpolate: solver={solver!r} applies to method='geodesic' only; method={method!r} "
                       "uses Newton's method", UserWarning, stacklevel=2)
@@ -320,7 +348,7 @@ def interpolate(
                       f"length^2) is outside [{lo:g}, {hi:g}], {regime}", UserWarning, stacklevel=2)
     settings = {"start": start, "bending_weight": bending_weight, "bending_weight_source": weight_source,
                 "bending_ratio": ratio, "mu": mu, "lambda": lam, "tol": tol, "max_iter": max_iter,
-                "max_time": max_time}
+                "max_time": max_time, "skip": bool(skip), "skip_tol": skip_tol, "isometric": bool(isometric)}
     energy = ShellEnergy(topo, bending_weight=bending_weight, mu=mu, lam=lam)
     zA, zB = to_nric(A, topo), to_nric(B, topo)
     callback = None if progress is None else (lambda it, x, info: progress(info))
@@ -340,15 +368,18 @@ def interpolate(
         from .integrability import Integrability
         from .path import NRICPathProblem
 
-        constraints = Integrability(topo)
-        problem = NRICPathProblem(topo, energy, zA, zB, n_steps, constraints)
-        Z0 = start_path(zA, zB, n_steps, start, topo=topo, V_start=A)
+        scale = float(max(np.abs(A).max(initial=0.0), np.abs(B).max(initial=0.0)))
+        free, constraints, skip_note = _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, scale)
+        problem = NRICPathProblem(topo, energy, zA, zB, n_steps, constraints, free=free, z_held=zA)
+        Z0 = to_nric(start_frames, topo) if start_frames is not None else \
+            start_path(zA, zB, n_steps, start, topo=topo, V_start=A)
         x0 = problem.x_from_path(Z0)
         t_setup = time.perf_counter()
-        if problem.n == 0:
+        if problem.n == 0 or skip_note:
             sres = None
             x = x0
-            success, message, iters, nfac = True, "no inner shapes (n_steps = 1)", 0, 0
+            success, iters, nfac = True, 0, 0
+            message = skip_note or "no inner shapes (n_steps = 1)"
         else:
             # On annuli and tori the NRIC path is only the start of the refinement in positions below: a
             # looser tolerance there is enough (the refinement decides the accuracy).
@@ -392,7 +423,9 @@ def interpolate(
     else:  # nodal
         from .nodal_path import solve_nodal_geodesic
 
-        if start == "linear":  # the classical start: linear blend of positions
+        if start == "frames":
+            start_positions = start_frames
+        elif start == "linear":  # the classical start: linear blend of positions
             start_positions = None
         elif start == "half":
             start_positions = np.repeat(B[None], n_steps + 1, axis=0)
@@ -401,7 +434,7 @@ def interpolate(
             start_positions, _ = _reconstruct_path(start_path(zA, zB, n_steps, "linear"), topo, A, B,
                                                    force_lsq=True)
         else:
-            raise ValueError(f"start must be one of {STARTS}, got {start!r}")
+            raise NRICError(f"start must be one of {STARTS}, got {start!r}")
         t_setup = time.perf_counter()
         frames_raw, sres = solve_nodal_geodesic(topo, A, B, n_steps, bending_weight=bending_weight, mu=mu,
                                                 lam=lam, tol=tol, max_iter=max_iter, spd_backend=spd_backend,
@@ -458,6 +491,40 @@ def interpolate(
         step_energies_bending=parts["bending"].numpy(),
         history=history,
     )
+
+
+def _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, coordinate_scale=None):
+    """``(free, constraints, note)`` of the NRIC path problem: which entries are solved for, the conditions
+    that remain, and a message if nothing needs solving (``free`` None means all)."""
+    from .integrability import Integrability
+    from .path import free_indices
+    from .region import DEFAULT_RINGS, region_of_change
+
+    E = topo.n_edges
+    if isometric:
+        gap = float(np.max(np.abs(zA[:E] - zB[:E]) / np.maximum(zA[:E], zB[:E])))
+        if gap > 1e-6:
+            raise NRICError(f"isometric=True needs ends with equal edge lengths (to 1e-6 relative); they differ by "
+                             f"up to {gap:.3g} relative")
+        return free_indices(topo, lengths=False), Integrability(topo), None
+    if not skip:
+        return None, Integrability(topo), None
+    region = region_of_change(topo, zA, zB, rings=DEFAULT_RINGS if skip_rings is None else skip_rings,
+                              skip_tol=skip_tol, coordinate_scale=coordinate_scale)
+    settings["region"] = region.summary()
+    if region.n_changed_edges == 0:
+        return None, Integrability(topo), ("the ends have the same NRIC (equal, or a rigid motion apart): "
+                                           "every inner shape is the same, nothing to solve")
+    if region.n_free_edges > _REGION_WORTH * E:
+        return None, Integrability(topo), None
+    settings["region"]["held"] = True
+    return (free_indices(topo, edges=region.free_edges),
+            Integrability(topo, vertices=region.constrained_vertices), None)
+
+
+# Restricted solves only while the free part is at most this fraction of the edges (else the full problem: the
+# energy and reconstruction cost of the whole mesh is paid either way, so a large free part saves little).
+_REGION_WORTH = 0.5
 
 
 def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time=None, start_only=False):

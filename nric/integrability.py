@@ -127,14 +127,15 @@ class _RingGroup:
     themselves (a mesh with a few high-valence poles no longer pays the largest valence for every vertex).
     """
 
-    def __init__(self, topo: Topology, rings, members: np.ndarray, valence: int):
+    def __init__(self, topo: Topology, rings, members: np.ndarray, valence: int, ring_rows=None):
         self.W = int(valence)
-        self.members = members  # positions r in the interior-vertex order (constraint rows 3r .. 3r + 2)
+        self.members = members  # positions r in the operator's vertex order (constraint rows 3r .. 3r + 2)
         self.n = len(members)
         E = topo.n_edges
-        face = rings.faces[members, : self.W]
-        local = rings.local[members, : self.W]
-        self.edge_in = np.ascontiguousarray(rings.edges[members, : self.W].T)  # e_k: carries theta and side a
+        rows = members if ring_rows is None else ring_rows[members]  # rows of ``rings``
+        face = rings.faces[rows, : self.W]
+        local = rings.local[rows, : self.W]
+        self.edge_in = np.ascontiguousarray(rings.edges[rows, : self.W].T)  # e_k: carries theta and side a
         self.edge_out = np.ascontiguousarray(topo.face_edges[face, (local + 1) % 3].T)  # e_{k+1}: side b
         self.edge_opposite = np.ascontiguousarray(topo.face_edges[face, local].T)  # side c
         self.gather = np.stack([E + self.edge_in, self.edge_in, self.edge_out, self.edge_opposite])  # (4, W, n)
@@ -150,26 +151,42 @@ class Integrability:
     Parameters
     ----------
     topo : Topology
+    vertices : (n,) int array, optional
+        Only the conditions of these interior vertices (increasing), e.g. where a path is not held fixed;
+        default all interior vertices.
 
     Attributes
     ----------
     n_constraints : int
-        ``3 * n_interior_vertices``.
+        ``3 * n_interior_vertices`` (of the selected vertices).
+    vertices : (n_interior,) int64 array
+        The vertices whose conditions the rows hold, in row order.
     n_variables : int
         ``2 * n_edges``.
     """
 
-    def __init__(self, topo: Topology):
+    def __init__(self, topo: Topology, vertices=None):
         if not isinstance(topo, Topology):
             raise TypeError(f"topo: expected a nric.Topology, got {type(topo).__name__}")
         self.topo = topo
         rings = topo.one_rings
-        self.n_interior = len(rings.vertices)
+        if vertices is None:
+            ring_rows = np.arange(len(rings.vertices))
+        else:
+            vertices = np.asarray(vertices, np.int64).reshape(-1)
+            ring_rows = np.searchsorted(rings.vertices, vertices)
+            ok = (ring_rows < len(rings.vertices)) & (rings.vertices[np.minimum(ring_rows, len(rings.vertices) - 1)]
+                                                      == vertices) if len(rings.vertices) else vertices < 0
+            if not np.all(ok) or np.any(np.diff(vertices) <= 0):
+                raise ValueError("vertices: expected increasing indices of interior vertices")
+        self.vertices = np.asarray(rings.vertices, np.int64)[ring_rows]
+        self.n_interior = len(ring_rows)
         self.n_constraints = 3 * self.n_interior
         self.n_variables = 2 * topo.n_edges
-        valence = np.asarray(rings.valence, np.int64)
+        valence = np.asarray(rings.valence, np.int64)[ring_rows]
         self.max_valence = int(valence.max()) if self.n_interior else 0
-        self.groups = [_RingGroup(topo, rings, np.flatnonzero(valence == w), w) for w in np.unique(valence)]
+        self.groups = [_RingGroup(topo, rings, np.flatnonzero(valence == w), w, ring_rows)
+                       for w in np.unique(valence)]
         order = np.concatenate([g.members for g in self.groups]) if self.groups else np.zeros(0, np.int64)
         self._inverse = np.argsort(order)  # group-concatenated vertex order -> interior order
         self._device_cache: dict = {}

@@ -21,9 +21,18 @@ from .topology import Topology
 __all__ = ["PathProblem", "NRICPathProblem", "free_indices"]
 
 
-def free_indices(topo: Topology) -> np.ndarray:
-    """Indices into ``z`` of the entries a path optimises: all lengths, then interior-edge dihedrals."""
-    return np.concatenate([np.arange(topo.n_edges), topo.n_edges + topo.interior_edges]).astype(np.int64)
+def free_indices(topo: Topology, edges=None, lengths: bool = True) -> np.ndarray:
+    """Indices into ``z`` of the entries a path optimises: lengths, then interior-edge dihedrals.
+
+    ``edges`` (bool mask over edges, optional) restricts them to those edges; ``lengths=False`` leaves the
+    lengths out (the isometric geodesic, over angles only).
+    """
+    free = np.ones(topo.n_edges, bool) if edges is None else np.asarray(edges, bool)
+    interior = np.zeros(topo.n_edges, bool)
+    interior[topo.interior_edges] = True
+    parts = [np.flatnonzero(free)] if lengths else []
+    parts.append(topo.n_edges + np.flatnonzero(free & interior))
+    return np.concatenate(parts).astype(np.int64)
 
 
 class PathProblem:
@@ -173,11 +182,20 @@ class NRICPathProblem(PathProblem):
     n_steps : int
     constraints : Integrability or None
         ``None`` (or a mesh without interior vertices) gives an unconstrained problem.
+    free : (n_free,) increasing int array, optional
+        The entries of ``z`` that are unknowns (:func:`free_indices`); the others are held at their values in
+        ``z_held`` (default ``z_start``) in every inner shape. The constraints passed should then be those of
+        the vertices whose rings touch an unknown (the others hold by themselves); Jacobian and Hessian entries
+        of held entries are dropped.
+    z_held : (2 * n_edges,) array, optional
     """
 
-    def __init__(self, topo: Topology, energy, z_start, z_end, n_steps: int, constraints=None):
+    def __init__(self, topo: Topology, energy, z_start, z_end, n_steps: int, constraints=None, free=None,
+                 z_held=None):
         self.topo = topo
-        super().__init__(energy, z_start, z_end, n_steps, free_indices(topo))
+        free = free_indices(topo) if free is None else np.asarray(free, np.int64)
+        held = z_start if z_held is None else z_held
+        super().__init__(energy, z_start, z_end, n_steps, free, y_fixed=held)
         self.constraints_op = constraints if (constraints is not None and constraints.n_constraints) else None
         self.m = (self.K - 1) * self.constraints_op.n_constraints if self.constraints_op else 0
         # The length and angle of one edge in one shape are ordered together by the nested-dissection ordering
@@ -230,8 +248,9 @@ class NRICPathProblem(PathProblem):
         jv = jv.numpy() if isinstance(jv, torch.Tensor) else np.asarray(jv)
         if self._jac is None:
             self._jac = self._block_diagonal_structure(*op.jacobian_pattern, op.n_constraints, 2 * self.topo.n_edges)
-        indptr, indices, shape = self._jac
-        return c, sp.csr_matrix((jv.reshape(-1).copy(), indices, indptr), shape=shape)
+        indptr, indices, shape, keep = self._jac
+        values = jv[:, keep] if keep is not None else jv
+        return c, sp.csr_matrix((values.reshape(-1).copy(), indices, indptr), shape=shape)
 
     def constraint_hessian(self, x, lam) -> sp.csr_matrix:
         op = self.constraints_op
@@ -243,36 +262,38 @@ class NRICPathProblem(PathProblem):
         if self._chess is None:
             self._chess = self._block_diagonal_structure(*op.hessian_pattern, 2 * self.topo.n_edges,
                                                           2 * self.topo.n_edges, square=True)
-        indptr, indices, shape = self._chess
-        return sp.csr_matrix((hv.reshape(-1).copy(), indices, indptr), shape=shape)
+        indptr, indices, shape, keep = self._chess
+        values = hv[:, keep] if keep is not None else hv
+        return sp.csr_matrix((values.reshape(-1).copy(), indices, indptr), shape=shape)
 
     def _block_diagonal_structure(self, rows, cols, n_rows_block, n_cols_block, square=False):
         """CSR structure of ``K - 1`` copies of one block pattern (rows in CSR order, columns mapped to ``x``).
 
-        ``self.free`` is increasing, so the column map keeps each row's columns sorted.
+        ``self.free`` is increasing, so the column map keeps each row's columns sorted. Entries in held
+        columns (and, for the square Hessian, rows) are dropped: ``keep`` selects the values that remain (None
+        if all do).
         """
         rows = np.asarray(rows, np.int64)
         cols = np.asarray(cols, np.int64)
         pc = self._pos[cols]
+        keep = pc >= 0
         if square:
             pr = self._pos[rows]
-            if np.any(pr < 0) or np.any(pc < 0):
-                raise ValueError("constraint Hessian touches a non-free entry (a boundary-edge angle)")
-            rows_b, n_rows_b = pr, self.n_free
+            keep &= pr >= 0
+            rows_b, n_rows_b = pr[keep], self.n_free
         else:
-            if np.any(pc < 0):
-                raise ValueError("constraint Jacobian touches a non-free entry (a boundary-edge angle)")
-            rows_b, n_rows_b = rows, n_rows_block
+            rows_b, n_rows_b = rows[keep], n_rows_block
+        pc = pc[keep]
         nb = self.K - 1
         counts = np.bincount(rows_b, minlength=n_rows_b)
         # Values arrive per block in the op's CSR order of (row, col) in the full z space; after mapping rows
         # through pos (monotone) that order is still row-major sorted.
         indptr_block = np.concatenate([[0], np.cumsum(counts)])
-        nnz = len(rows)
+        nnz = len(rows_b)
         indptr = np.concatenate([indptr_block[:-1] + b * nnz for b in range(nb)] + [[nb * nnz]]).astype(np.int64)
         indices = np.concatenate([pc + b * self.n_free for b in range(nb)]).astype(np.int64)
         n_cols = nb * self.n_free
-        return indptr, indices, (nb * n_rows_b, n_cols)
+        return indptr, indices, (nb * n_rows_b, n_cols), (None if keep.all() else np.flatnonzero(keep))
 
 
 class _HessianAssembly:

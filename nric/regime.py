@@ -30,6 +30,8 @@ import math
 
 import numpy as np
 
+from .errors import NRICError
+
 __all__ = [
     "PAPER_BENDING_WEIGHT",
     "UNIT_SIZE",
@@ -86,12 +88,12 @@ def resolve_bending_weight(A, B, edges, bending_weight=None, bending_ratio_=None
     or for a negative or non-finite value.
     """
     if bending_weight is not None and bending_ratio_ is not None:
-        raise ValueError("give bending_weight or bending_ratio, not both "
+        raise NRICError("give bending_weight or bending_ratio, not both "
                          f"(got bending_weight={bending_weight!r}, bending_ratio={bending_ratio_!r})")
     for name, value in (("bending_weight", bending_weight), ("bending_ratio", bending_ratio_)):
         if value is not None and not (isinstance(value, (int, float, np.floating, np.integer))
                                       and math.isfinite(value) and value >= 0):
-            raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+            raise NRICError(f"{name} must be a finite number >= 0, got {value!r}")
     if bending_weight is not None:
         return float(bending_weight), "given"
     if bending_ratio_ is not None:
