@@ -1,7 +1,10 @@
 """Geodesic solvers side by side: wall time, iterations, factorisations and energy, in one run.
 
     python benchmarks/bench_geodesic.py [--quick] [--cases plate121,plate4SD,finger4,finger8]
-                                        [--methods kkt,al,nodal] [--threads 1]
+                                        [--methods kkt,al,nodal] [--threads 1] [--baseline REV]
+
+``--baseline REV`` also runs every case with the solver of git revision ``REV`` (checked out into a temporary
+worktree, run in a subprocess on the same machine in the same run) and adds its rows, marked ``@REV``.
 
 Cases (meshes from ../shared/data): plate121 rolled A -> B with K = 14, plate4SD with K = 8, finger 0 -> 1 with
 K = 4 and K = 8. For each case every method runs on the same machine in the same process; the table gives the
@@ -30,6 +33,7 @@ DATA = ROOT.parent / "shared" / "data"
 CASES = {
     "plate121": ("plate/plate121_rolledA.ply", "plate/plate121_rolledB.ply", 14),
     "plate4SD": ("plate/plate4SD_rolledA.ply", "plate/plate4SD_rolledB.ply", 8),
+    "plate4SD14": ("plate/plate4SD_rolledA.ply", "plate/plate4SD_rolledB.ply", 14),
     "finger4": ("finger/finger0.ply", "finger/finger1.ply", 4),
     "finger8": ("finger/finger0.ply", "finger/finger1.ply", 8),
 }
@@ -73,6 +77,59 @@ def run_case(name, methods, repeats):
     return rows
 
 
+def _case_in_subprocess(tree, name, m):
+    """One case with the ``nric`` found in ``tree``, in a fresh process (its own timing and peak memory)."""
+    import json
+    import os
+    import subprocess
+
+    a, b, K = CASES[name]
+    code = ("import json, resource, sys, time, warnings; warnings.simplefilter('ignore'); "
+            "import torch; torch.set_num_threads(1); "
+            "from nric.geodesic import interpolate; from nric.io import load_mesh; "
+            f"A, F = load_mesh({str(DATA / a)!r}); B, _ = load_mesh({str(DATA / b)!r}); "
+            f"kw = {METHODS[m]!r}; interpolate(A, B, F, 2, **kw); "
+            f"t = time.perf_counter(); r = interpolate(A, B, F, {K}, **kw); "
+            "w = time.perf_counter() - t; "
+            "print(json.dumps(dict(wall_s=w, iterations=r.iterations, "
+            "factorizations=r.n_factorizations, path_energy=r.path_energy, "
+            "max_G=r.max_integrability_violation, success=bool(r.success), "
+            "peak_rss_GB=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6)))")
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    out = subprocess.run([sys.executable, "-c", code], cwd=str(tree), env=env, capture_output=True, text=True,
+                         check=True)
+    return {"case": name, "n_steps": K, **json.loads(out.stdout.strip().splitlines()[-1])}
+
+
+def run_side_by_side(rev, cases, methods):
+    """Every case with this checkout's solver and with revision ``rev``'s (a temporary git worktree), each in
+    its own process, alternating, so that both see the same machine state."""
+    import subprocess
+    import tempfile
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="nric-baseline-") as tmp:
+        tree = Path(tmp) / "tree"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), rev], check=True,
+                       capture_output=True)
+        try:
+            for name in cases:
+                for m in methods:
+                    for label, where in ((m, ROOT), (f"{m}@{rev}", tree)):
+                        row = dict(_case_in_subprocess(where, name, m), method=label)
+                        rows.append(row)
+                        print(f"  {name:<10} {label:<14} {row['wall_s']:8.2f} s  it={row['iterations']:<4} "
+                              f"fact={row['factorizations']:<5} E={row['path_energy']:.12f} "
+                              f"rss={row['peak_rss_GB']:.2f} GB", flush=True)
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
+    for r in rows:
+        ours = next(o for o in rows if o["case"] == r["case"] and o["method"] == r["method"].split("@")[0])
+        r["time_ratio_to_kkt"] = r["wall_s"] / ours["wall_s"]
+        r["energy_rel_diff_to_kkt"] = (r["path_energy"] - ours["path_energy"]) / ours["path_energy"]
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="plate121 only, kkt and al")
@@ -81,23 +138,28 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "bench_geodesic.csv"))
+    ap.add_argument("--baseline", default=None, help="git revision whose solver runs the same cases (same run)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     cases = ["plate121"] if args.quick else args.cases.split(",")
     methods = ["kkt", "al"] if args.quick else args.methods.split(",")
     rows = []
-    for c in cases:
-        rows += run_case(c, methods, args.repeats)
+    if args.baseline:
+        rows = run_side_by_side(args.baseline, cases, [m for m in methods if m in ("kkt", "al", "nodal")])
+    else:
+        for c in cases:
+            rows += run_case(c, methods, args.repeats)
     cols = ["case", "method", "n_steps", "wall_s", "time_ratio_to_kkt", "iterations", "factorizations",
-            "path_energy", "energy_rel_diff_to_kkt", "max_G", "step_ratio", "success"]
+            "path_energy", "energy_rel_diff_to_kkt", "max_G", "peak_rss_GB", "success"]
     print()
     print(" ".join(f"{c:>14}" for c in cols))
     for r in rows:
-        print(" ".join(f"{r[c]:>14.6g}" if isinstance(r[c], float) else f"{str(r[c]):>14}" for c in cols))
+        print(" ".join(f"{r.get(c, ''):>14.6g}" if isinstance(r.get(c), float) else f"{str(r.get(c, '')):>14}"
+                       for c in cols))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "w", newline="") as fh:
-        wr = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        wr = csv.DictWriter(fh, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         wr.writeheader()
         wr.writerows(rows)
     print(f"wrote {out}")

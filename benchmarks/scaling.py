@@ -30,7 +30,7 @@ def solve_case(name: str, n_steps: int) -> dict:
 
 def run(quick: bool):
     sizes = ["sphere1", "sphere2"] if quick else \
-        ["sphere2", "sphere3", "sphere4", "limb32x160x8", "sphere5", "limb64x320x10"]
+        ["sphere2", "sphere3", "sphere4", "limb32x160x8", "sphere5", "limb64x320x10"]  # 162 .. 20482 vertices
     shared = [] if quick else [s for s in ("plate121", "finger", "defSphere", "plate4SD") if available(s)]
     rows = []
     for name in sizes + shared:

@@ -7,7 +7,7 @@ import numpy as np
 from .common import path_errors, scene, timed
 
 
-def region_study(name: str, K: int, rings_list, tols):
+def region_study(name: str, K: int, rings_list, tols, tol_rings=None):
     """Region of change against the full solve: time and error for buffer widths and skip tolerances."""
     from nric.geodesic import interpolate
 
@@ -17,7 +17,8 @@ def region_study(name: str, K: int, rings_list, tols):
              "speedup": 1.0, "iterations": full.iterations, "energy_excess": 0.0, "vertex_deviation": 0.0,
              "free_edges": 1.0, "success": bool(full.success)}]
     variants = [(f"rings={k}", dict(skip_rings=k)) for k in rings_list]
-    variants += [(f"skip_tol={t:g}", dict(skip_tol=t)) for t in tols]
+    variants += [(f"skip_tol={t:g}" + (f", rings={tol_rings}" if tol_rings is not None else ""),
+                  dict(skip_tol=t, **({} if tol_rings is None else {"skip_rings": tol_rings}))) for t in tols]
     variants.insert(0, ("default", {}))
     for label, kwargs in variants:
         r, t = timed(interpolate, A, B, F, K, **kwargs)
@@ -102,8 +103,8 @@ def run(quick: bool):
     if quick:
         region = region_study("limb12x40x4", 4, [2, 12], [1e-6])
     else:
-        region = region_study("limb32x160x8", 4, [2, 6, 12, 24, 48], [1e-8, 1e-6, 1e-4, 1e-2])
-        region += region_study("finger", 4, [], [1e-8, 1e-6, 1e-4, 1e-2])
+        region = region_study("limb48x300x10", 4, [8, 16, 32, 64], [])
+        region += region_study("finger", 4, [], [1e-6, 1e-4, 1e-3, 1e-2], tol_rings=8)
     return region, rules(quick)
 
 

@@ -12,19 +12,19 @@ from __future__ import annotations
 from .common import path_errors, position_blend, scene, timed
 
 QUICK_SCENES = [("plate", 8), ("limb12x40x4", 4)]
-FULL_SCENES = [("plate121", 14), ("finger", 4), ("limb32x160x8", 4)]
+FULL_SCENES = [("plate121", 14), ("finger", 4)]
 
 
 def settings(quick: bool):
     """``(method label, interpolate keyword arguments)`` of every row of one scene."""
-    tols = [1e-2, 1e-6] if quick else [1e-2, 1e-3, 1e-4, 1e-6, 1e-8]
+    tols = [1e-2, 1e-6] if quick else [1e-2, 1e-4, 1e-6, 1e-8]
     rows = [("position blend", None), ("NRIC blend + least squares", dict(method="linear"))]
     rows += [("nodal geodesic", dict(method="nodal", start="least-squares", tol=t)) for t in tols]
     rows += [("NRIC geodesic (KKT)", dict(tol=t, skip=False)) for t in tols]
-    rows += [("NRIC geodesic (KKT)", dict(max_iter=i, skip=False)) for i in ([1, 2] if quick else [1, 2, 3, 4, 6])]
+    rows += [("NRIC geodesic (KKT)", dict(max_iter=i, skip=False)) for i in ([1, 2] if quick else [1, 2, 4, 6])]
     rows += [("NRIC geodesic (AL)", dict(solver="augmented-lagrangian", tol=t, skip=False))
-             for t in ([1e-4] if quick else [1e-3, 1e-4, 1e-5, 1e-7])]
-    region = [dict(), dict(skip_tol=1e-8), dict(skip_tol=1e-6), dict(skip_tol=1e-4)]
+             for t in ([1e-4] if quick else [1e-3, 1e-5])]
+    region = [dict(skip_rings=4), dict(skip_rings=4, skip_tol=1e-6), dict(skip_tol=1e-3), dict(skip_tol=1e-2)]
     rows += [("NRIC geodesic, region of change", r) for r in (region[:2] if quick else region)]
     return rows
 
