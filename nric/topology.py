@@ -31,7 +31,7 @@ import numpy as np
 
 from .errors import MeshValidationError, NonManifoldError, OrientationError, TopologyMismatchError
 
-__all__ = ["Topology", "DualTree", "check_same_connectivity"]
+__all__ = ["Topology", "DualTree", "check_same_connectivity", "as_topology"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -624,3 +624,12 @@ def _as_faces(F, name: str) -> np.ndarray:
 def _frozen(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
+
+
+def as_topology(F, n_vertices=None) -> "Topology":
+    """``F`` itself if it is a :class:`Topology`, else the topology of faces given as an array or tensor."""
+    if isinstance(F, Topology):
+        return F
+    if hasattr(F, "detach"):  # a torch tensor, on any device
+        F = F.detach().cpu().numpy()
+    return Topology.from_faces(np.asarray(F), n_vertices)

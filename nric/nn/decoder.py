@@ -67,19 +67,12 @@ from ..reconstruct import (
     reconstruction_weights,
 )
 from ..topology import Topology
+from ..topology import as_topology as _as_topology
 from .implicit import StationaryProblem, stationary_point
 
 __all__ = ["NRICDecoder", "METHODS"]
 
 METHODS = ("least_squares", "frames", "auto")
-
-
-def _as_topology(F, n_vertices=None) -> Topology:
-    if isinstance(F, Topology):
-        return F
-    if isinstance(F, torch.Tensor):
-        F = F.detach().cpu().numpy()
-    return Topology.from_faces(np.asarray(F), n_vertices)
 
 
 def _wrap(angle):

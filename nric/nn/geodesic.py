@@ -47,18 +47,10 @@ from ..errors import ConvergenceWarning
 from ..integrability import Integrability
 from ..linalg import NotPositiveDefiniteError, SPDSolver
 from ..path import NRICPathProblem, free_indices
-from ..topology import Topology
+from ..topology import as_topology as _as_topology
 from .implicit import StationaryProblem, stationary_point
 
 __all__ = ["geodesic_path", "GeodesicPath"]
-
-
-def _as_topology(F, n_vertices=None) -> Topology:
-    if isinstance(F, Topology):
-        return F
-    if isinstance(F, torch.Tensor):
-        F = F.detach().cpu().numpy()
-    return Topology.from_faces(np.asarray(F), n_vertices)
 
 
 def _energy_parameter(value, name: str):

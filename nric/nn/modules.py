@@ -15,20 +15,12 @@ from ..energies import ShellEnergy
 from ..errors import InadmissibleNRICError
 from ..integrability import Integrability
 from ..reconstruct import reconstruct_frames
-from ..topology import Topology
+from ..topology import as_topology as _topology
 from .admissible import DEFAULT_FRACTION, admissible_lengths, length_box
 
 __all__ = ["NRICMap", "ShellEnergyModule", "IntegrabilityModule", "NRICShape", "DiscreteGeodesic"]
 
 PARAMETRIZATIONS = ("admissible", "raw")
-
-
-def _topology(F, n_vertices=None) -> Topology:
-    if isinstance(F, Topology):
-        return F
-    if isinstance(F, torch.Tensor):
-        F = F.detach().cpu().numpy()
-    return Topology.from_faces(np.asarray(F), n_vertices)
 
 
 def _positions(V, name: str) -> torch.Tensor:
