@@ -137,7 +137,10 @@ def test_batch_equals_loop_and_auto_splits_the_batch():
     auto = NRICDecoder(F, reference=V, method="auto")(Z).reshape(3, -1, 3)
     lsq = NRICDecoder(F, reference=V)(Z).reshape(3, -1, 3)
     frames = NRICDecoder(F, reference=V, method="frames")(Z).reshape(3, -1, 3)
-    assert torch.equal(auto[1], frames[1]) and torch.equal(auto[0], lsq[0]) and torch.equal(auto[2], lsq[2])
+    # Each item decoded the way its residual asks for (the least squares may take another path to the same
+    # fit when run on a sub-batch, so agreement is to rounding, not bit for bit).
+    assert torch.equal(auto[1], frames[1])
+    torch.testing.assert_close(auto[[0, 2]], lsq[[0, 2]], rtol=0, atol=1e-12)
 
 
 def test_float32_within_1e5_and_kept():
