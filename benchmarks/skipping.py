@@ -27,7 +27,8 @@ def region_study(name: str, K: int, rings_list, tols, tol_rings=None):
         rows.append({"scene": name, "n_vertices": len(A), "K": K, "variant": label, "wall_s": t,
                      "speedup": t_full / t, "iterations": r.iterations, "energy_excess": err["energy_excess"],
                      "vertex_deviation": err["vertex_deviation"],
-                     "free_edges": region.get("n_free_edges", len(A)) / max(region.get("n_edges", 1), 1),
+                     # fraction of the edges solved for (1 where the region was not worth holding)
+                     "free_edges": (region["n_free_edges"] / region["n_edges"]) if region.get("held") else 1.0,
                      "success": bool(r.success)})
     return rows
 
