@@ -72,7 +72,8 @@ def handle_info(args) -> int:
     report = {"file": str(args.mesh), "n_vertices": int(len(V)), "n_faces": int(len(F)),
               "coordinate_precision": np.dtype(dtype).name}
     problem = None
-    rtol = args.degenerate_tol if args.degenerate_tol is not None else DEGENERATE_ULPS * float(np.finfo(dtype).eps)
+    precision = dtype if np.issubdtype(np.dtype(dtype), np.floating) else np.float64  # integer coordinates
+    rtol = args.degenerate_tol if args.degenerate_tol is not None else DEGENERATE_ULPS * float(np.finfo(precision).eps)
     try:
         topo = validate_mesh(V, F, name=str(args.mesh), degenerate_rtol=rtol, warn_slivers=False)
     except MeshValidationError as exc:

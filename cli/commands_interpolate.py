@@ -69,14 +69,14 @@ def add_parsers(subparsers) -> None:
                    help="start from the frames of an earlier run (DIR/frame_*.ply, K + 1 of them): a converged "
                         "path restarts in 0-1 iterations")
     p.add_argument("--full", action="store_true",
-                   help="solve for every edge; by default edges equal in A and B far from where they differ are "
-                        "held (the buffer grows until the full problem is solved to tolerance)")
+                   help="solve for every edge; by default edges equal in A and B beyond a buffer of --skip-rings "
+                        "vertex rings around those that differ are held at their common value")
     p.add_argument("--skip-tol", type=float, default=None,
                    help="edges whose lengths (relative) and angles (radians) differ by at most this count as equal "
                         "(default: equal to rounding); trades accuracy for time")
     p.add_argument("--skip-rings", type=int, default=None,
-                   help="hold edges beyond this many vertex rings of the changed ones, without the full-problem "
-                        "check (default: grow the buffer until the check passes)")
+                   help="width of that buffer in vertex rings (default 96; the difference to --full decays about "
+                        "exponentially with it)")
     p.add_argument("--isometric", action="store_true",
                    help="the isometric geodesic of the reference code: lengths held at A's (A and B must have equal "
                         "lengths), only the dihedral angles are solved for")

@@ -325,11 +325,16 @@ def interpolate(
         if start not in STARTS:
             raise NRICError(f"start must be one of {STARTS} or an array of frames, got {start!r}")
     else:
-        start_frames = np.asarray(start, np.float64)
+        try:
+            start_frames = np.asarray(start, np.float64)
+        except (TypeError, ValueError):
+            raise NRICError(f"start: expected {STARTS} or an array of frames, got {start!r}") from None
         if start_frames.shape != (n_steps + 1, np.shape(A)[0], 3) or not np.all(np.isfinite(start_frames)):
             raise NRICError(f"start: expected {STARTS} or finite frames of shape {(n_steps + 1, np.shape(A)[0], 3)}, "
                              f"got an array of shape {start_frames.shape}")
         start = "frames"
+    if start_frames is not None and method == "linear":
+        raise NRICError("start frames apply to method='geodesic' or 'nodal'; method='linear' has no start")
     if isometric and method != "geodesic":
         raise NRICError(f"isometric=True applies to method='geodesic' only, got method={method!r}")
     if method != "geodesic" and solver != "kkt":
@@ -338,6 +343,9 @@ def interpolate(
     A, B, topo = _validate_pair(A, B, F)
     from .regime import VALIDATED_BENDING_RATIOS, bending_ratio as ratio_of, resolve_bending_weight
 
+    for name, value in (("bending_weight", bending_weight), ("bending_ratio", bending_ratio)):
+        if isinstance(value, bool):
+            raise NRICError(f"{name} must be a number, got {value!r}")
     bending_weight, weight_source = resolve_bending_weight(A, B, topo.edges, bending_weight, bending_ratio)
     ratio = ratio_of(bending_weight, A, topo.edges)
     lo, hi = VALIDATED_BENDING_RATIOS
@@ -377,7 +385,8 @@ def interpolate(
         t_setup = time.perf_counter()
         if problem.n == 0 or skip_note:
             sres = None
-            x = x0
+            # Nothing to solve: every inner shape is the common NRIC (a given start path is not the answer).
+            x = problem.x_from_path(start_path(zA, zB, n_steps, "linear")) if skip_note else x0
             success, iters, nfac = True, 0, 0
             message = skip_note or "no inner shapes (n_steps = 1)"
         else:
@@ -502,6 +511,10 @@ def _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, coo
 
     E = topo.n_edges
     if isometric:
+        if not topo.simply_connected:
+            raise NRICError("isometric=True needs a simply connected mesh (its result is exact only there; on "
+                            f"this mesh, genus {topo.genus} with {topo.n_boundary_loops} boundary loops, the "
+                            "refinement in positions would change the lengths)")
         gap = float(np.max(np.abs(zA[:E] - zB[:E]) / np.maximum(zA[:E], zB[:E])))
         if gap > 1e-6:
             raise NRICError(f"isometric=True needs ends with equal edge lengths (to 1e-6 relative); they differ by "
@@ -513,8 +526,13 @@ def _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, coo
                               skip_tol=skip_tol, coordinate_scale=coordinate_scale)
     settings["region"] = region.summary()
     if region.n_changed_edges == 0:
-        return None, Integrability(topo), ("the ends have the same NRIC (equal, or a rigid motion apart): "
-                                           "every inner shape is the same, nothing to solve")
+        if skip_tol is None:
+            note = ("the ends have the same NRIC (equal, or a rigid motion apart): every inner shape is the "
+                    "same, nothing to solve")
+        else:
+            note = (f"every edge of A and B agrees within skip_tol={skip_tol:g}: the inner shapes are held at A's "
+                    "NRIC, not solved for (a smaller skip_tol, or skip=False, solves)")
+        return None, Integrability(topo), note
     if region.n_free_edges > _REGION_WORTH * E:
         return None, Integrability(topo), None
     settings["region"]["held"] = True

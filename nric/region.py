@@ -72,7 +72,7 @@ def region_of_change(topo: Topology, z_start, z_end, *, rings: int = DEFAULT_RIN
     -------
     Region
     """
-    if isinstance(rings, bool) or int(rings) != rings or rings < 0:
+    if isinstance(rings, bool) or not isinstance(rings, (int, np.integer)) or rings < 0:
         raise NRICError(f"rings must be an integer >= 0, got {rings!r}")
     if skip_tol is not None and not (np.isfinite(skip_tol) and skip_tol >= 0):
         raise NRICError(f"skip_tol must be a finite number >= 0, got {skip_tol!r}")
@@ -95,6 +95,8 @@ def region_of_change(topo: Topology, z_start, z_end, *, rings: int = DEFAULT_RIN
         grow = region.copy()
         grow[j[region[i]]] = True
         grow[i[region[j]]] = True
+        if np.array_equal(grow, region):  # the region covers its components: wider buffers change nothing
+            break
         region = grow
     free = region[i] | region[j]
     # A vertex's conditions read the lengths and angles of its ring edges and the lengths opposite in its ring

@@ -606,6 +606,7 @@ def test_kkt_newton_caps_factorizations_and_time():
     x0 = -problem.solution()[0] + 0.3
     capped = kkt_newton(problem, x0, max_factorizations=1, warn=False)
     assert not capped.success and "factorisation limit of 1" in capped.message
+    assert capped.stats.n_factorizations == 1  # the cap counts what the result reports
     timed = kkt_newton(problem, x0, max_time=1e-9, warn=False)
     assert not timed.success and "time limit" in timed.message and timed.nit <= 1
 

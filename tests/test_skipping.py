@@ -133,3 +133,34 @@ def test_cli_skip_options(tmp_path, capsys):
     assert code == 2 and "expected 4 frame_" in err
     code, _, err = run(capsys, "interpolate", a, b, "-K", 4, "--out", tmp_path / "y", "--isometric")
     assert code == 2 and "isometric=True needs ends with equal edge lengths" in err
+
+
+def test_edge_cases_of_skipping_found_in_review(tmp_path):
+    V, F = shapes.grid(6, 6)
+    A = shapes.roll(V, 0.2)
+    noisy = np.stack([A] + [A + 0.05 * np.random.default_rng(k).standard_normal(A.shape) for k in (1, 2)] + [A])
+    # Equal ends: a given start path is not the answer, the common shape is.
+    res = interpolate(A, A.copy(), F, 3, start=noisy)
+    assert res.success and res.path_energy == pytest.approx(0.0, abs=1e-12)
+    # Every edge within a huge skip_tol: said as such, not as "the same NRIC".
+    B = shapes.fold(V, 0.3, at=0.5)
+    loose = interpolate(A, B, F, 3, skip_tol=10.0)
+    assert "agrees within skip_tol=10" in loose.message
+    # The isometric geodesic is refused where the refinement in positions would change lengths.
+    keep = np.ones(len(F), bool)
+    keep[20] = False  # a hole: an annulus
+    Fa = F[keep]
+    used = np.unique(Fa)
+    remap = np.full(len(V), -1)
+    remap[used] = np.arange(len(used))
+    Va, Fa = V[used], remap[Fa]
+    with pytest.raises(NRICError, match="isometric=True needs a simply connected mesh"):
+        interpolate(Va, shapes.fold(Va, 0.5), Fa, 3, isometric=True)
+    # A huge buffer stops growing once the region covers the mesh.
+    topo = Topology.from_faces(F)
+    region = region_of_change(topo, to_nric(A, topo), to_nric(B, topo), rings=10**9)
+    assert region.n_free_edges == topo.n_edges
+    with pytest.raises(NRICError, match="rings must be an integer"):
+        region_of_change(topo, to_nric(A, topo), to_nric(B, topo), rings="x")
+    with pytest.raises(NRICError, match="bending_weight must be a number"):
+        interpolate(A, B, F, 3, bending_weight=True)

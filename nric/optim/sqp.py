@@ -126,10 +126,11 @@ def kkt_newton(
     merits = []  # merit function value at every iterate, for the stall test
     watch, watchdog_pause = None, 0  # watchdog state (see below) and iterations before it may start again
     stalled = False
+    capped = False  # the factorisation cap ended an iteration
     success, message, stuck = False, f"no convergence within {max_iter} iterations", None
 
-    def factorizations():
-        return spd.n_factorizations + (projector.spd.n_factorizations if projector is not None else 0)
+    def factorizations():  # of the KKT matrix: what the cap limits and the result reports
+        return spd.n_factorizations
 
     for it in range(max_iter + 1):
         grad_L = g - J.T @ lam if m else g
@@ -190,8 +191,11 @@ def kkt_newton(
             # attempt 0: the Newton step; later attempts: a larger shift (shorter, more gradient-like steps,
             # as a shrinking trust region would give) after a failed line search.
             factor, shift, rho = _factorize_with_shift(system, H, HC, Jm, rho_ratio, memory, spd, stats,
-                                                       max_shift_tries, escalate=attempt)
+                                                       max_shift_tries, escalate=attempt,
+                                                       max_factorizations=max_factorizations)
             if factor is None:
+                if factorizations() >= max_factorizations:
+                    capped = True
                 break
             rtol = min(1e-3, max(viol, opt / scale) ** 2.0) if m else 0.0
             dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam, stats=stats, rtol=rtol,
@@ -228,6 +232,9 @@ def kkt_newton(
             accepted = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats)
             if accepted is not None:
                 lam_new = lam
+        if accepted is None and capped:
+            message = f"factorisation limit of {max_factorizations} reached after {it} iterations"
+            break
         if accepted is None:
             if factor is None:
                 stuck = "the KKT matrix could not be made positive definite on the constraint null space"
@@ -239,7 +246,11 @@ def kkt_newton(
         if watch is not None:
             phi_new = state[1] + nu * float(np.abs(state[4]).sum()) if np.isfinite(state[1]) else np.inf
             phi_saved = watch["f0"] + nu * watch["c1"]
-            improved = np.isfinite(phi_new) and _kkt_residuals(state, m) <= watch["residuals"]
+            if np.isfinite(phi_new):
+                (v_new, o_new), (v_old, o_old) = _kkt_residuals(state, m), watch["residuals"]
+                improved = v_new <= v_old and o_new <= o_old
+            else:
+                improved = False
             if phi_new <= phi_saved + 1e-4 * watch["slope"] + noise.merit(watch["f0"], nu) or improved:
                 watch = None  # the detour paid off: a lower merit, or both KKT residuals below the saved ones
             else:
@@ -251,8 +262,9 @@ def kkt_newton(
                     if m:
                         projector.update(J)
                     if cut_step is None:
+                        saved_viol = float(np.abs(c).max(initial=0.0))
                         cut_step = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats) \
-                            if m and viol > tol_constraint else None
+                            if m and saved_viol > tol_constraint else None
                         lam_new = lam
                     if cut_step is None:
                         stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
@@ -272,7 +284,7 @@ def kkt_newton(
         if fallback and m and not stalled:  # a stall is where the augmented Lagrangian stalls too
             return _hand_over(problem, x, lam, stuck, stats, spd, projector, t_start, tol_constraint,
                               tol_optimality * scale / max(float(np.abs(g - J.T @ lam).max(initial=0.0)), 1e-300),
-                              max_iter, max_time, spd_backend, callback, warn, best)
+                              max_iter, max_time, spd_backend, callback, warn, best, tol_optimality * scale)
     elif not success and best[0] < max(float(np.abs(c).max(initial=0.0)) / tol_constraint,
                                        float(np.abs(g - J.T @ lam).max(initial=0.0)) / (tol_optimality * scale)):
         error, x, f, g, c, J, lam, viol, opt = best
@@ -410,7 +422,7 @@ def _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats):
 
 
 def _hand_over(problem, x, lam, reason, stats, spd, projector, t_start, tol_constraint, tol_optimality_rel,
-               max_iter, max_time, spd_backend, callback, warn, best):
+               max_iter, max_time, spd_backend, callback, warn, best, opt_tol):
     """Continue a stuck KKT-Newton solve with the augmented Lagrangian method from its best iterate."""
     from .augmented_lagrangian import augmented_lagrangian
 
@@ -432,7 +444,7 @@ def _hand_over(problem, x, lam, reason, stats, spd, projector, t_start, tol_cons
     stats.n_factorizations = spd.n_factorizations + al.stats.n_factorizations
     message = f"KKT-Newton: {reason}; augmented Lagrangian from the best iterate: {al.message}"
     x_out, lam_out, viol, opt, fun = al.x, al.lam, al.constraint_violation, al.optimality, al.fun
-    if not al.success and best[0] < max(viol / tol_constraint, 0.0):
+    if not al.success and best[0] < max(viol / tol_constraint, opt / opt_tol):
         _, x_out, fun, g, c, J, lam_out, viol, opt = best
     if not al.success:
         message = _with_diagnosis(problem, x_out, message)
@@ -521,7 +533,7 @@ class _ShiftMemory:
 
 
 def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_tries, escalate=0,
-                          rho_growth=100.0, max_rho_factor=1e4):
+                          rho_growth=100.0, max_rho_factor=1e4, max_factorizations=None):
     """Cholesky of ``H_L + shift I + rho J^T J``; on failure grow ``rho``, then the shift.
 
     A failure with a modest ``rho`` often only means that ``rho J^T J`` does not yet outweigh negative
@@ -536,6 +548,8 @@ def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_t
     base = system.choose_rho(H, HC, rho_ratio) if J is not None else 0.0
 
     def attempt(rho_factor, shift):
+        if max_factorizations is not None and spd.n_factorizations >= max_factorizations:
+            return None  # the solve's cap: no more attempts
         try:
             factor = spd.factorize(system.assemble(H, HC, base * rho_factor, shift))
         except NotPositiveDefiniteError:
@@ -565,6 +579,8 @@ def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_t
         else:
             trial, growth = 1e-4 * diag, 10.0  # its size is not known yet: start small, grow fast
     for _ in range(max_tries):
+        if max_factorizations is not None and spd.n_factorizations >= max_factorizations:
+            break
         done = attempt(memory.rho_factor, trial)
         if done is not None:
             if not escalate:
