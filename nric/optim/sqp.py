@@ -247,7 +247,7 @@ def kkt_newton(
             phi_new = state[1] + nu * float(np.abs(state[4]).sum()) if np.isfinite(state[1]) else np.inf
             phi_saved = watch["f0"] + nu * watch["c1"]
             if np.isfinite(phi_new):
-                (v_new, o_new), (v_old, o_old) = _kkt_residuals(state, m), watch["residuals"]
+                (v_new, o_new), (v_old, o_old) = _kkt_residuals(state, m, lam_new), watch["residuals"]
                 improved = v_new <= v_old and o_new <= o_old
             else:
                 improved = False
@@ -307,15 +307,12 @@ _FULL_ORDERING_SIZE = 20000  # unknowns from which METIS orders every unknown ra
 _WATCHDOG = 4  # full Newton steps allowed before the merit must have fallen below the saved point
 
 
-def _kkt_residuals(state, m):
-    """``(max |c|, max |grad L|)`` at an evaluated state with least-squares multipliers of its own."""
+def _kkt_residuals(state, m, lam):
+    """``(max |c|, max |grad L|)`` at an evaluated state, with the multipliers ``lam`` of the step to it."""
     x, f, g, H, c, J = state
     viol = float(np.abs(c).max(initial=0.0))
     if not m:
         return viol, float(np.abs(g).max(initial=0.0))
-    from scipy.sparse.linalg import lsqr
-
-    lam = lsqr(J.T, g, atol=1e-14, btol=1e-14, iter_lim=200)[0]
     return viol, float(np.abs(g - J.T @ lam).max(initial=0.0))
 
 
