@@ -37,6 +37,7 @@ import scipy.sparse as sp
 
 from ..errors import ConvergenceWarning, NRICError
 from ..linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_order
+from .newton import _VALUE_NOISE
 from .problem import SolverResult, SolverStats
 
 __all__ = ["kkt_newton"]
@@ -157,8 +158,8 @@ def kkt_newton(
             break
         if watch is None and _stalled(merits, noise.merit(f, nu), [h["violation"] for h in stats.history],
                                       [h["optimality"] for h in stats.history]):
-            _, x_b, _, g_b, c_b, _, lam_b, viol_b, opt_b = best
-            viol_floor, opt_floor = _precision_floor(problem, x_b, lam_b, g_b, c_b, m, stats)
+            _, x_b, _, g_b, c_b, J_b, lam_b, viol_b, opt_b = best
+            viol_floor, opt_floor = _precision_floor(problem, x_b, lam_b, g_b, c_b, J_b, m, stats)
             if viol_b <= max(tol_constraint, 100 * viol_floor) and opt_b <= max(tol_optimality * scale,
                                                                                 100 * opt_floor):
                 success = True
@@ -339,7 +340,7 @@ class _Noise:
         self.c1 = 16 * _EPS * m * max(1.0, float(np.abs(c0).max(initial=0.0)))
 
     def merit(self, f, nu):
-        return 32 * _EPS * abs(f) + nu * self.c1
+        return _VALUE_NOISE * abs(f) + nu * self.c1
 
 
 def _stalled(merits, merit_noise, violations, optimalities, window=_STALL_WINDOW):
@@ -353,7 +354,7 @@ def _stalled(merits, merit_noise, violations, optimalities, window=_STALL_WINDOW
     return min(violations[-window:]) >= 0.5 * before_v and min(optimalities[-window:]) >= 0.5 * before_o
 
 
-def _precision_floor(problem, x, lam, g, c, m, stats):
+def _precision_floor(problem, x, lam, g, c, J, m, stats):
     """How much rounding the unknowns by a few ulps moves ``max |c|`` and ``max |grad L|``: the floor below
     which no iteration can push them."""
     rng = np.random.default_rng(0)
@@ -363,7 +364,6 @@ def _precision_floor(problem, x, lam, g, c, m, stats):
     if not m:
         return 0.0, float(np.abs(g_near - g).max(initial=0.0))
     c_near, J_near = problem.constraints(x_near, 1)
-    _, J = problem.constraints(x, 1)
     grad_floor = np.abs((g_near - J_near.T @ lam) - (g - J.T @ lam)).max(initial=0.0)
     return float(np.abs(c_near - c).max(initial=0.0)), float(grad_floor)
 
