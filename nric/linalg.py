@@ -153,7 +153,16 @@ class SPDSolver:
         self.ordering = None if ordering is None else np.asarray(ordering, np.int64)
         self._perm = None
         self._symbolic = None
+        self._expected = None
+        self._embedding = None
         self.n_factorizations = 0
+
+    def expect_pattern(self, P: sp.spmatrix) -> None:
+        """Structure the coming matrices share (values that happen to be zero included): the symbolic
+        analysis covers it, so no matrix needs a second analysis when a cancelling entry reappears."""
+        lower = sp.tril(sp.csr_matrix(P), format="csc")
+        lower.sort_indices()
+        self._expected = lower
 
     def factorize(self, A: sp.spmatrix):
         """Factorise symmetric ``A`` (both triangles stored); raise :class:`NotPositiveDefiniteError` if not SPD."""
@@ -175,24 +184,68 @@ class SPDSolver:
         lower = sp.tril(A, format="csc")
         lower.sort_indices()
         sym = self._symbolic
-        if sym is None or sym[0] != n or not (np.array_equal(sym[1], lower.indptr)
-                                               and np.array_equal(sym[2], lower.indices)):
+        data = lower.data
+        if sym is not None and sym[0] == n and not (np.array_equal(sym[1], lower.indptr)
+                                                    and np.array_equal(sym[2], lower.indices)):
+            # Sparse sums drop entries that cancel to zero, so a matrix of a fixed structure can arrive with
+            # a few entries missing: embed it into the analysed pattern rather than analyse again (a new
+            # analysis costs time, and an ordering made for a thinner pattern costs fill: 70 % longer
+            # factorisations seen on plate4SD K = 14). A pattern that is not contained grows the analysed one.
+            data = self._embed(lower, sym)
+            if data is None:
+                keys = np.union1d(sym[5], _csc_keys(lower))
+                cols, rows = np.divmod(keys, n)
+                union = sp.csc_matrix((np.zeros(len(keys)), (rows, cols)), shape=(n, n))
+                union.sort_indices()
+                self._symbolic = sym = None
+                lower = union
+                data = self._embed(sp.tril(A, format="csc"), (n, union.indptr, union.indices, None, None, keys))
+        if (sym is None or sym[0] != n) and self._expected is not None and self._expected.shape[0] == n:
+            # analyse the expected structure (which later values may fill), holding these values
+            expected = self._expected
+            keys = _csc_keys(expected)
+            data = self._embed(lower, (n, expected.indptr, expected.indices, None, None, keys))
+            if data is None:  # more than expected: analyse the union
+                keys = np.union1d(keys, _csc_keys(lower))
+                cols, rows = np.divmod(keys, n)
+                expected = sp.csc_matrix((np.zeros(len(keys)), (rows, cols)), shape=(n, n))
+                expected.sort_indices()
+                data = self._embed(lower, (n, expected.indptr, expected.indices, None, None, keys))
+            lower = expected
+        if sym is None or sym[0] != n:
             cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(lower.indptr))
-            S = cvxopt.spmatrix(lower.data.astype(np.float64), lower.indices.astype(np.int64), cols, (n, n))
+            S = cvxopt.spmatrix(np.asarray(data, np.float64), lower.indices.astype(np.int64), cols, (n, n))
             cholmod.options["supernodal"] = 2
             if self.ordering is not None and len(self.ordering) == n:
                 F = cholmod.symbolic(S, p=cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i"))
             else:
                 F = cholmod.symbolic(S)
-            self._symbolic = sym = (n, lower.indptr.copy(), lower.indices.copy(), S, F)
+            self._symbolic = sym = (n, lower.indptr.copy(), lower.indices.copy(), S, F, _csc_keys(lower))
+            self._embedding = None
         S, F = sym[3], sym[4]
-        S.V = cvxopt.matrix(lower.data.astype(np.float64))
+        S.V = cvxopt.matrix(np.asarray(data, np.float64))
         cholmod.options["supernodal"] = 2
         try:
             cholmod.numeric(S, F)
         except ArithmeticError as exc:
             raise NotPositiveDefiniteError(f"CHOLMOD: not positive definite (column {exc})") from None
         return _CvxoptFactor(F)
+
+    def _embed(self, lower, sym):
+        """Values of ``lower`` (csc, sorted) scattered into the analysed pattern ``sym``, or None if some
+        entry lies outside it. The map is cached for the last such pattern (it recurs every iteration)."""
+        cache = getattr(self, "_embedding", None)
+        if cache is not None and np.array_equal(cache[0], lower.indptr) and np.array_equal(cache[1], lower.indices):
+            slots = cache[2]
+        else:
+            keys = _csc_keys(lower)
+            slots = np.searchsorted(sym[5], keys)
+            if np.any(slots >= len(sym[5])) or not np.array_equal(sym[5][np.minimum(slots, len(sym[5]) - 1)], keys):
+                return None
+            self._embedding = (lower.indptr.copy(), lower.indices.copy(), slots)
+        data = np.zeros(len(sym[5]))
+        data[slots] = lower.data
+        return data
 
     def _superlu(self, A):
         n = A.shape[0]
@@ -220,6 +273,12 @@ class _CvxoptFactor:
         B = cvxopt.matrix(np.ascontiguousarray(b, dtype=np.float64))
         cholmod.solve(self.factor, B)
         return np.array(B).reshape(np.shape(b))
+
+
+def _csc_keys(M: sp.csc_matrix) -> np.ndarray:
+    """``col * n + row`` of every stored entry of a csc matrix with sorted indices (increasing)."""
+    cols = np.repeat(np.arange(M.shape[1], dtype=np.int64), np.diff(M.indptr))
+    return cols * M.shape[0] + M.indices.astype(np.int64)
 
 
 def nested_dissection_order(A: sp.spmatrix, groups=None):

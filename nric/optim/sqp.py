@@ -185,7 +185,9 @@ def kkt_newton(
                 # shape) is cheaper to compute; on the full graph it gives the factor with less fill, which pays
                 # from about 2e4 unknowns on (finger K = 8: 95 -> 65 s; plate121 K = 14: 0.88 -> 1.12 s).
                 groups = getattr(problem, "dof_groups", None) if len(x) < _FULL_ORDERING_SIZE else None
-                spd.ordering = nested_dissection_order(system.pattern(H, HC, Jm), groups)
+                pattern = system.pattern(H, HC, Jm)
+                spd.ordering = nested_dissection_order(pattern, groups)
+                spd.expect_pattern(pattern)
         system.new_iterate(Jm)
         accepted, newton = None, None
         for attempt in range(1 + _MAX_RECOVERY):
@@ -200,6 +202,7 @@ def kkt_newton(
                 break
             rtol = min(1e-3, max(viol, opt / scale) ** 2.0) if m else 0.0
             dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam, stats=stats, rtol=rtol,
+                                     residual_floor=0.1 * tol_constraint,
                                      anchor=projector.project(J, lam) if m else None)
             # l1 merit: penalty above the multipliers' size makes dx a descent direction.
             lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
@@ -491,12 +494,14 @@ class _AugmentedSystem:
 
     def pattern(self, H, HC, J) -> sp.csr_matrix:
         """Structure of ``M`` (for the fill-reducing ordering)."""
-        P = abs(H) + self._eye
+        # Ones on every stored entry: values that happen to be zero (identical shapes in the half/half start,
+        # say) must not thin the graph METIS orders, or later iterates pay for the fill it did not see.
+        P = _ones(H) + self._eye
         if HC is not None:
-            P = P + abs(HC)
+            P = P + _ones(HC)
         if J is not None:
-            absJ = abs(J)
-            P = P + (absJ.T @ absJ)
+            ones_J = _ones(J)
+            P = P + (ones_J.T @ ones_J)
         return P.tocsr()
 
     def choose_rho(self, H, HC, ratio) -> float:
@@ -517,6 +522,11 @@ class _AugmentedSystem:
     def mean_abs_diagonal(self, H, HC) -> float:
         dh = H.diagonal() - (HC.diagonal() if HC is not None else 0.0)
         return max(float(np.abs(dh).mean()), 1e-300)
+
+
+def _ones(A) -> sp.csr_matrix:
+    A = sp.csr_matrix(A)
+    return sp.csr_matrix((np.ones(len(A.data)), A.indices, A.indptr), shape=A.shape)
 
 
 class _ShiftMemory:
@@ -587,7 +597,7 @@ def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_t
     return None, trial, base * memory.rho_factor
 
 
-def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60, anchor=None):
+def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60, anchor=None, residual_floor=0.0):
     """Newton step on the KKT system from the factor of ``M = H_L + shift I + rho J^T J``.
 
     The first solve gives the stabilised step ``dx = -M^-1 (g - J^T lam + rho J^T c)``,
@@ -627,6 +637,13 @@ def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60, anc
             r_target = r_target + delta * anchor
         S = LinearOperator((m, m), matvec=lambda v: J @ factor.solve(J.T @ v) + delta * v, dtype=np.float64)
         P = LinearOperator((m, m), matvec=lambda v: rho * v, dtype=np.float64)
+        # dx is recomputed from lam with the factor, so the linearised stationarity residual is zero for any
+        # lam; the Schur residual is exactly the linearised constraint residual J dx + c. Below
+        # ``residual_floor`` (a tenth of the constraint tolerance) it cannot matter: MINRES stops when
+        # |r| <= rtol |rho S| |lam| (scipy's test), so that level is reached with rtol = floor rho / |lam|.
+        lam_norm = float(np.linalg.norm(lam))
+        if residual_floor > 0 and lam_norm > 0:
+            rtol = min(max(rtol, residual_floor * rho / lam_norm), 1e-3)
         lam, _ = minres(S, r_target, x0=lam, rtol=rtol, maxiter=max_iter, M=P, callback=count)
         dx = factor.solve(J.T @ lam - base)
         n_solves += 2 + counter[0]

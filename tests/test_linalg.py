@@ -1,0 +1,108 @@
+"""Sparse assembly and the SPD factorisation backends (nric.linalg)."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from nric.linalg import (
+    NotPositiveDefiniteError,
+    PatternAssembler,
+    SPDSolver,
+    available_spd_backends,
+    nested_dissection_order,
+)
+
+
+def _laplacian_2d(k, shift=0.1):
+    """SPD 5-point Laplacian on a k x k grid plus ``shift I``."""
+    T = sp.diags([-np.ones(k - 1), 2 * np.ones(k), -np.ones(k - 1)], [-1, 0, 1])
+    eye = sp.identity(k)
+    return (sp.kron(T, eye) + sp.kron(eye, T) + shift * sp.identity(k * k)).tocsr()
+
+
+def test_pattern_assembler_sums_duplicates_into_a_fixed_pattern():
+    rows, cols = np.array([0, 1, 0, 2, 0]), np.array([0, 1, 0, 2, 2])
+    asm = PatternAssembler(rows, cols, (3, 3))
+    A = asm.assemble([1.0, 2.0, 3.0, 4.0, 5.0])
+    np.testing.assert_array_equal(A.toarray(), [[4, 0, 5], [0, 2, 0], [0, 0, 4]])
+    zero = asm.assemble(np.zeros(5))
+    assert zero.nnz == asm.nnz == 4  # explicit zeros keep the structure
+
+
+@pytest.mark.parametrize("backend", available_spd_backends())
+def test_spd_solver_solves_and_detects_indefinite_matrices(backend):
+    A = _laplacian_2d(12)
+    rng = np.random.default_rng(0)
+    b = rng.standard_normal(A.shape[0])
+    solver = SPDSolver(backend, ordering=nested_dissection_order(A))
+    x = solver.factorize(A).solve(b)
+    np.testing.assert_allclose(A @ x, b, rtol=0, atol=1e-10 * np.abs(b).max())
+    with pytest.raises(NotPositiveDefiniteError):
+        solver.factorize(A - 1.0 * sp.identity(A.shape[0], format="csr"))
+    # a failed attempt leaves the solver usable
+    x = solver.factorize(2 * A).solve(b)
+    np.testing.assert_allclose(2 * A @ x, b, rtol=0, atol=1e-10 * np.abs(b).max())
+    assert solver.n_factorizations == 3
+
+
+@pytest.mark.skipif("cvxopt" not in available_spd_backends(), reason="cvxopt not installed")
+def test_cvxopt_reuses_its_analysis_when_entries_cancel_or_return():
+    """Sparse sums drop entries that cancel to zero: a matrix missing a few entries of the analysed structure
+    must reuse that analysis (same symbolic factor), and one with new entries grows it, with right solves."""
+    A = _laplacian_2d(10)
+    n = A.shape[0]
+    b = np.linspace(1.0, 2.0, n)
+    thin = A.tolil()
+    thin[3, 4] = thin[4, 3] = 0.0
+    thin = sp.csr_matrix(thin)
+    thin.eliminate_zeros()
+    assert thin.nnz == A.nnz - 2
+
+    solver = SPDSolver("cvxopt")
+    solver.factorize(A)
+    analysed = solver._symbolic[4]
+    for M in (thin, A, thin):
+        x = solver.factorize(M).solve(b)
+        np.testing.assert_allclose(M @ x, b, atol=1e-11)
+        assert solver._symbolic[4] is analysed
+
+    wider = A.tolil()
+    wider[0, n - 1] = wider[n - 1, 0] = -0.05
+    wider = sp.csr_matrix(wider)
+    x = solver.factorize(wider).solve(b)
+    np.testing.assert_allclose(wider @ x, b, atol=1e-11)
+    grown = solver._symbolic[4]
+    assert grown is not analysed
+    x = solver.factorize(A).solve(b)  # the grown analysis holds A too
+    np.testing.assert_allclose(A @ x, b, atol=1e-11)
+    assert solver._symbolic[4] is grown
+
+
+@pytest.mark.skipif("cvxopt" not in available_spd_backends(), reason="cvxopt not installed")
+def test_cvxopt_expected_pattern_is_analysed_from_the_first_factorisation():
+    A = _laplacian_2d(8)
+    thin = A.tolil()
+    thin[1, 2] = thin[2, 1] = 0.0
+    thin = sp.csr_matrix(thin)
+    thin.eliminate_zeros()
+    solver = SPDSolver("cvxopt")
+    solver.expect_pattern(A)
+    b = np.ones(A.shape[0])
+    x = solver.factorize(thin).solve(b)
+    np.testing.assert_allclose(thin @ x, b, atol=1e-11)
+    analysed = solver._symbolic[4]
+    x = solver.factorize(A).solve(b)
+    np.testing.assert_allclose(A @ x, b, atol=1e-11)
+    assert solver._symbolic[4] is analysed
+
+
+def test_nested_dissection_order_is_a_permutation_and_keeps_groups_together():
+    pytest.importorskip("pymetis")
+    A = _laplacian_2d(9)
+    n = A.shape[0]
+    perm = nested_dissection_order(A)
+    np.testing.assert_array_equal(np.sort(perm), np.arange(n))
+    groups = np.arange(n) // 3
+    perm = nested_dissection_order(A, groups)
+    np.testing.assert_array_equal(np.sort(perm), np.arange(n))
+    assert np.all(np.diff(groups[perm].reshape(-1, 3), axis=1) == 0)
