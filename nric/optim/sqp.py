@@ -15,8 +15,8 @@ and ``rho`` is large enough). One solve with its factor gives the stabilised ste
 whose matrix has eigenvalues ``s / (1 + rho s)``, close to ``1 / rho`` except along nearly redundant
 constraints, then refines the multipliers to a tolerance that tightens as the iterates converge (inexact
 Newton). A failed Cholesky factorisation is the inertia test: ``rho``, then a shift ``delta``, grows until it
-succeeds (capped). The Hessian of the Lagrangian uses minimum-norm, damped multipliers, so nearly redundant
-constraints (six per shape on closed surfaces) cannot spoil it. Steps are globalised by an ``l1`` merit line
+succeeds (capped). Along exactly redundant constraints (six per shape on closed surfaces) the multipliers
+are held at their minimum-norm values, so the undetermined part cannot spoil the Hessian of the Lagrangian. Steps are globalised by an ``l1`` merit line
 search with one second-order correction against the Maratos effect, and accepted at rounding level when the
 predicted decrease is below what ``f`` can resolve.
 
@@ -174,9 +174,12 @@ def kkt_newton(
             break
         stats.n_iterations += 1
 
-        # Redundant constraints (closed surfaces have six per shape) leave part of lam undetermined; that part
-        # does not change grad L but would change the Hessian of L, so the Hessian uses the minimum-norm lam.
-        HC = problem.constraint_hessian(x, projector.project(J, lam)) if m else None
+        # The Hessian of L takes the multipliers of the last KKT solve as they are. Along exactly redundant
+        # constraints (six per shape on closed surfaces) they are pinned to the minimum-norm values by the
+        # solve's Tikhonov anchor; elsewhere, also along nearly redundant combinations, they are what the KKT
+        # system determines. Projecting them to damped minimum-norm values instead made the Hessian
+        # inexact there: finger K = 4 took 12 instead of 9 iterations, a 5186-vertex capsule 5 instead of 4.
+        HC = problem.constraint_hessian(x, lam) if m else None
         Jm = J if m else None
         if system is None or not system.matches(H, HC, Jm):
             system = _AugmentedSystem(H, HC, Jm)
@@ -656,9 +659,10 @@ class _MultiplierProjector:
     """Minimum-norm multipliers through one factorisation of ``J J^T + eps I`` per Jacobian.
 
     ``eps`` is ``_MULTIPLIER_DAMPING`` (1e-4) of the mean diagonal: it leaves the well-determined multipliers
-    nearly unchanged (only the Hessian of L uses these) and damps those of nearly redundant constraint
-    combinations (closed surfaces: singular values around 1e-3 of the largest), whose huge, erratic values
-    would otherwise make the Hessian of the Lagrangian useless.
+    nearly unchanged and damps those of nearly redundant constraint combinations (closed surfaces: singular
+    values around 1e-3 of the largest), whose large values would otherwise set the merit penalty and the
+    Tikhonov anchor of the KKT solve. Used for the start multipliers, the anchor, the merit penalty and the
+    restoration step.
     """
 
     def __init__(self, backend):
