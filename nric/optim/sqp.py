@@ -543,12 +543,13 @@ class _ShiftMemory:
 
 
 def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_tries, escalate=0,
-                          rho_growth=100.0, max_rho_factor=1e4, max_factorizations=None):
+                          rho_growth=100.0, max_rho_factor=1e2, max_factorizations=None):
     """Cholesky of ``H_L + shift I + rho J^T J``; on failure grow ``rho``, then the shift.
 
     A failure with a modest ``rho`` often only means that ``rho J^T J`` does not yet outweigh negative
     curvature of ``H_L`` across nearly redundant constraint directions: a larger ``rho`` fixes that without
-    biasing the step. Only if that is not enough is ``H_L`` shifted (inertia correction), starting from a
+    biasing the step. One growth step (x100) is tried: where that fails, a further x100 failed as well in
+    every case seen (finger K = 4, a twisted bar: two factorisations wasted per such iteration). Only if that is not enough is ``H_L`` shifted (inertia correction), starting from a
     third of the last shift that worked (as interior point codes do); while shifts are needed, ``rho`` is not
     grown again. ``escalate = k > 0`` asks for a
     shift at least ``10^k`` times the last one (after a failed line search). Returns ``(factor, shift, rho)``;
