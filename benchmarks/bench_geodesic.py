@@ -1,14 +1,17 @@
-"""Geodesic solvers side by side: wall time, iterations, factorisations and energy, in one run.
+"""Geodesic solvers side by side: wall time, iterations, factorisations, solves, energy and peak memory.
 
-    python benchmarks/bench_geodesic.py [--quick] [--cases plate121,plate4SD,finger4,finger8]
+    python benchmarks/bench_geodesic.py [--quick] [--cases plate121,finger4,...]
                                         [--methods kkt,al,nodal] [--threads 1] [--baseline REV]
 
-``--baseline REV`` also runs every case with the solver of git revision ``REV`` (checked out into a temporary
-worktree, run in a subprocess on the same machine in the same run) and adds its rows, marked ``@REV``.
+``--baseline REV`` runs every case with this checkout's solver and with the solver of git revision ``REV``
+(checked out into a temporary worktree), each in a fresh process of its own (so each has its own peak memory),
+alternating, on the same input arrays, in the same run; the old rows are marked ``@REV``.
 
-Cases (meshes from ../shared/data): plate121 rolled A -> B with K = 14, plate4SD with K = 8, finger 0 -> 1 with
-K = 4 and K = 8. For each case every method runs on the same machine in the same process; the table gives the
-ratios to the default solver (kkt). Writes benchmarks/results/bench_geodesic.csv.
+Cases: the speed issue's table. plate121 rolled A -> B with K = 14, plate4SD with K = 8 and 14, finger 0 -> 1
+with K = 4 and 8 (meshes from ../shared/data), and two generated closed surfaces: ``sphere2k5``, an icosphere
+of 2562 vertices bent and twisted, and ``limb5k``, a capsule of 5186 vertices whose end bends by 120 degrees
+(the stress suite's large-deformation case), both with K = 4. Without ``--baseline`` every method runs in this
+process and the table gives the ratios to the default solver (kkt). Writes benchmarks/results/bench_geodesic.csv.
 """
 
 from __future__ import annotations
@@ -36,7 +39,27 @@ CASES = {
     "plate4SD14": ("plate/plate4SD_rolledA.ply", "plate/plate4SD_rolledB.ply", 14),
     "finger4": ("finger/finger0.ply", "finger/finger1.ply", 4),
     "finger8": ("finger/finger0.ply", "finger/finger1.ply", 8),
+    "sphere2k5": ("generated", "icosphere level 4, bent 0.8 and twisted 0.6", 4),
+    "limb5k": ("generated", "capsule 64 x 82, end bent by 120 degrees", 4),
 }
+
+
+def case_meshes(name):
+    """``(A, B, F, K)`` of a case."""
+    a, b, K = CASES[name]
+    if a != "generated":
+        A, F = load_mesh(DATA / a)
+        B, _ = load_mesh(DATA / b)
+        return A, B, F, K
+    from nric import shapes
+
+    if name == "sphere2k5":
+        V, F = shapes.icosphere(4)
+        return V, shapes.twist(shapes.bend(V, 0.8), 0.6), F, K
+    V, F = shapes.capsule(64, 82, radius=0.2, length=3.0)
+    return V, shapes.bend_limb(V, np.deg2rad(120.0), joint=1.6, width=0.6), F, K
+
+
 METHODS = {
     "kkt": dict(method="geodesic", solver="kkt"),
     "al": dict(method="geodesic", solver="augmented-lagrangian"),
@@ -46,9 +69,7 @@ METHODS = {
 
 
 def run_case(name, methods, repeats):
-    a, b, K = CASES[name]
-    A, F = load_mesh(DATA / a)
-    B, _ = load_mesh(DATA / b)
+    A, B, F, K = case_meshes(name)
     rows = []
     for m in methods:
         times, res = [], None
@@ -63,7 +84,7 @@ def run_case(name, methods, repeats):
             "wall_s": float(np.median(times)),
             "optimisation_s": res.wall_time_s["optimisation"],
             "iterations": res.iterations, "factorizations": res.n_factorizations,
-            "path_energy": res.path_energy,
+            "solves": _solves(res), "path_energy": res.path_energy,
             "max_G": res.max_integrability_violation,
             "step_ratio": float(res.step_energies.max() / res.step_energies.min()),
             "success": res.success,
@@ -77,23 +98,33 @@ def run_case(name, methods, repeats):
     return rows
 
 
-def _case_in_subprocess(tree, name, m):
-    """One case with the ``nric`` found in ``tree``, in a fresh process (its own timing and peak memory)."""
+def _solves(res):
+    """Triangular solves with the KKT factor (the solver's inner iterations), if the solver counts them."""
+    stats = getattr(getattr(res, "solver_result", None), "stats", None)
+    return int(stats.n_inner_iterations) if stats is not None else None
+
+
+def _case_in_subprocess(tree, name, m, meshes):
+    """One case with the ``nric`` found in ``tree``, in a fresh process (its own timing and peak memory), on
+    the arrays saved in ``meshes`` (an ``.npz`` with ``A``, ``B``, ``F``)."""
     import json
     import os
     import subprocess
 
-    a, b, K = CASES[name]
+    K = CASES[name][2]
     code = ("import json, resource, sys, time, warnings; warnings.simplefilter('ignore'); "
-            "import torch; torch.set_num_threads(1); "
-            "from nric.geodesic import interpolate; from nric.io import load_mesh; "
-            f"A, F = load_mesh({str(DATA / a)!r}); B, _ = load_mesh({str(DATA / b)!r}); "
-            f"kw = {METHODS[m]!r}; interpolate(A, B, F, 2, **kw); "
+            "import numpy as np, torch; torch.set_num_threads(1); "
+            "from nric.geodesic import interpolate; "
+            f"d = np.load({str(meshes)!r}); A, B, F = d['A'], d['B'], d['F']; "
+            f"kw = {METHODS[m]!r}; "
+            # warm-up on a small pair: lazy imports and first-call set-up are not part of the solve's time
+            f"interpolate(d['wA'], d['wB'], d['wF'], 2, **kw); "
             f"t = time.perf_counter(); r = interpolate(A, B, F, {K}, **kw); "
             "w = time.perf_counter() - t; "
+            "st = getattr(getattr(r, 'solver_result', None), 'stats', None); "
             "print(json.dumps(dict(wall_s=w, iterations=r.iterations, "
-            "factorizations=r.n_factorizations, path_energy=r.path_energy, "
-            "max_G=r.max_integrability_violation, success=bool(r.success), "
+            "factorizations=r.n_factorizations, solves=None if st is None else int(st.n_inner_iterations), "
+            "path_energy=r.path_energy, max_G=r.max_integrability_violation, success=bool(r.success), "
             "peak_rss_GB=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6)))")
     env = dict(os.environ, PYTHONPATH=str(tree))
     out = subprocess.run([sys.executable, "-c", code], cwd=str(tree), env=env, capture_output=True, text=True,
@@ -114,12 +145,17 @@ def run_side_by_side(rev, cases, methods):
                        capture_output=True)
         try:
             for name in cases:
+                A, B, F, _ = case_meshes(name)
+                meshes = Path(tmp) / f"{name}.npz"
+                wA, wB, wF, _ = case_meshes("plate121") if DATA.exists() else (A, B, F, None)
+                np.savez(meshes, A=A, B=B, F=F, wA=wA, wB=wB, wF=wF)
                 for m in methods:
                     for label, where in ((m, ROOT), (f"{m}@{rev}", tree)):
-                        row = dict(_case_in_subprocess(where, name, m), method=label)
+                        row = dict(_case_in_subprocess(where, name, m, meshes), method=label)
                         rows.append(row)
                         print(f"  {name:<10} {label:<14} {row['wall_s']:8.2f} s  it={row['iterations']:<4} "
-                              f"fact={row['factorizations']:<5} E={row['path_energy']:.12f} "
+                              f"fact={row['factorizations']:<5} solves={row['solves']} "
+                              f"E={row['path_energy']:.12f} "
                               f"rss={row['peak_rss_GB']:.2f} GB", flush=True)
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], capture_output=True)
@@ -150,7 +186,7 @@ def main(argv=None):
         for c in cases:
             rows += run_case(c, methods, args.repeats)
     cols = ["case", "method", "n_steps", "wall_s", "time_ratio_to_kkt", "iterations", "factorizations",
-            "path_energy", "energy_rel_diff_to_kkt", "max_G", "peak_rss_GB", "success"]
+            "solves", "path_energy", "energy_rel_diff_to_kkt", "max_G", "peak_rss_GB", "success"]
     print()
     print(" ".join(f"{c:>14}" for c in cols))
     for r in rows:
