@@ -9,6 +9,7 @@ import pytest
 import scipy.sparse as sp
 
 from nric.errors import ConvergenceWarning, NRICError
+from nric.linalg import available_spd_backends
 from nric.optim import kkt_newton
 from nric.optim.augmented_lagrangian import _AugmentedLagrangianFunctional, augmented_lagrangian
 from nric.optim.newton import armijo_step_length, line_search_newton
@@ -617,3 +618,55 @@ def test_kkt_newton_tells_the_precision_floor_from_a_stall():
     result = kkt_newton(problem, 1.1 * problem.solution()[0], tol_constraint=1e-300, tol_optimality=1e-300)
     assert result.success and "precision floor" in result.message
     assert result.constraint_violation <= 1e-14 and result.nit < 30
+
+
+class CoupledSphereProjection(SphereProjection):
+    """SphereProjection plus ``eps/2 sum_i (x_i0 x_i1)^2``: its Hessian keeps the (x_i0, x_i1) entries in its
+    structure, and they are exactly zero wherever x_i0 = 0 (so they vanish at a start on those planes)."""
+
+    eps = 0.3
+
+    def objective(self, x, order):
+        out = super().objective(x, order)
+        X = x.reshape(-1, 3)
+        p, q = X[:, 0], X[:, 1]
+        f = out if order == 0 else out[0]
+        f = f + 0.5 * self.eps * float(np.sum((p * q) ** 2))
+        if order == 0:
+            return f
+        g = out[1].copy().reshape(-1, 3)
+        g[:, 0] += self.eps * p * q ** 2
+        g[:, 1] += self.eps * q * p ** 2
+        if order == 1:
+            return f, g.ravel()
+        i0, i1 = 3 * np.arange(self.m), 3 * np.arange(self.m) + 1
+        rows = np.concatenate([np.arange(self.n), i0, i1, i0, i1])
+        cols = np.concatenate([np.arange(self.n), i0, i1, i1, i0])
+        vals = np.concatenate([np.full(self.n, self.s), self.eps * q ** 2, self.eps * p ** 2,
+                               2 * self.eps * p * q, 2 * self.eps * p * q])
+        H = sp.coo_matrix((vals, (rows, cols)), shape=(self.n, self.n)).tocsr()  # explicit zeros stay stored
+        return f, g.ravel(), H
+
+
+@pytest.mark.skipif("cvxopt" not in available_spd_backends(), reason="cvxopt not installed")
+def test_kkt_newton_analyses_the_structure_once_although_entries_start_at_zero(monkeypatch):
+    """Entries of the Hessian that are zero at the start but not later must be in the analysed pattern and in
+    the graph METIS orders: one symbolic analysis of the KKT matrix for the whole solve (a thinner first
+    analysis cost 70 % longer factorisations on plate4SD K = 14)."""
+    from cvxopt import cholmod
+
+    sizes = []
+    symbolic = cholmod.symbolic
+
+    def counting(S, *args, **kwargs):
+        sizes.append(S.size[0])
+        return symbolic(S, *args, **kwargs)
+
+    monkeypatch.setattr(cholmod, "symbolic", counting)
+    problem = CoupledSphereProjection(30, seed=4)
+    x0 = 1.2 * problem.solution()[0].reshape(-1, 3)
+    x0[:, 0] = 0.0  # every coupling entry of the Hessian is exactly zero here
+    result = kkt_newton(problem, x0.ravel(), spd_backend="cvxopt")
+    assert result.success, result.message
+    assert result.nit >= 3
+    assert sizes.count(problem.n) == 1
