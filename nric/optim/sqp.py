@@ -16,9 +16,9 @@ whose matrix has eigenvalues ``s / (1 + rho s)``, close to ``1 / rho`` except al
 constraints, then refines the multipliers to a tolerance that tightens as the iterates converge (inexact
 Newton). A failed Cholesky factorisation is the inertia test: ``rho``, then a shift ``delta``, grows until it
 succeeds (capped). Along exactly redundant constraints (six per shape on closed surfaces) the multipliers
-are held at their minimum-norm values, so the undetermined part cannot spoil the Hessian of the Lagrangian. Steps are globalised by an ``l1`` merit line
-search with one second-order correction against the Maratos effect, and accepted at rounding level when the
-predicted decrease is below what ``f`` can resolve.
+are held at their minimum-norm values, so the undetermined part cannot spoil the Hessian of the Lagrangian.
+Steps are globalised by an ``l1`` merit line search with one second-order correction against the Maratos
+effect, and accepted at rounding level when the predicted decrease is below what ``f`` can resolve.
 
 References
 ----------
@@ -549,9 +549,10 @@ def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_t
     A failure with a modest ``rho`` often only means that ``rho J^T J`` does not yet outweigh negative
     curvature of ``H_L`` across nearly redundant constraint directions: a larger ``rho`` fixes that without
     biasing the step. One growth step (x100) is tried: where that fails, a further x100 failed as well in
-    every case seen (finger K = 4, a twisted bar: two factorisations wasted per such iteration). Only if that is not enough is ``H_L`` shifted (inertia correction), starting from a
-    third of the last shift that worked (as interior point codes do); while shifts are needed, ``rho`` is not
-    grown again. ``escalate = k > 0`` asks for a
+    every case seen (finger K = 4, a twisted bar: two factorisations wasted per such iteration). Only if that
+    is not enough is ``H_L`` shifted (inertia correction), starting from a third of the last shift that
+    worked (as interior point codes do); while shifts are needed, ``rho`` is not grown again.
+    ``escalate = k > 0`` asks for a
     shift at least ``10^k`` times the last one (after a failed line search). Returns ``(factor, shift, rho)``;
     ``factor`` is None if nothing worked within ``max_tries`` shifts.
     """
