@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import sys
 import time
 import warnings
@@ -28,6 +29,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+os.environ.setdefault("NRIC_CACHE_DIR", "off")  # cold solves (the subprocesses inherit it)
 
 from nric.geodesic import interpolate  # noqa: E402
 from nric.io import load_mesh  # noqa: E402

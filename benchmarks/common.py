@@ -18,6 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 SHARED = Path(os.environ.get("NRIC_SHARED_DATA", ROOT.parent / "shared" / "data"))
+# Timings are of cold solves: no METIS ordering read back from an earlier run (set NRIC_CACHE_DIR to measure
+# warm ones).
+os.environ.setdefault("NRIC_CACHE_DIR", "off")
 
 
 def set_threads(n: int = 1) -> None:

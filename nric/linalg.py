@@ -302,10 +302,62 @@ def nested_dissection_order(A: sp.spmatrix, groups=None):
     G.eliminate_zeros()
     if G.nnz == 0:
         return np.argsort(groups, kind="stable")
-    perm, _ = pymetis.nested_dissection(pymetis.CSRAdjacency(G.indptr.astype(np.int32), G.indices.astype(np.int32)))
+    perm = _cached_order(G, lambda: pymetis.nested_dissection(
+        pymetis.CSRAdjacency(G.indptr.astype(np.int32), G.indices.astype(np.int32)))[0])
     rank = np.empty(n_groups, np.int64)
     rank[np.asarray(perm, np.int64)] = np.arange(n_groups)
     return np.lexsort((np.arange(n), rank[groups]))
+
+
+# Orderings of graphs from this many edges are kept on disk (METIS takes 0.7 s for finger K = 4 and 1.6 s for
+# plate4SD K = 14; a repeated run on the same meshes and K reads them back in milliseconds).
+_CACHED_ORDER_MIN_NNZ = 200_000
+
+
+def order_cache_dir():
+    """Where METIS orderings are cached: ``$NRIC_CACHE_DIR`` (``off`` disables the cache), else
+    ``$XDG_CACHE_HOME/nric`` or ``~/.cache/nric``; None when disabled."""
+    from pathlib import Path
+
+    env = os.environ.get("NRIC_CACHE_DIR")
+    if env is not None:
+        return None if env.strip().lower() in ("", "off", "0", "none") else Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "nric"
+
+
+def _cached_order(G: sp.csr_matrix, compute):
+    """``compute()`` (a permutation of ``G``'s nodes), through an on-disk cache keyed by ``G``'s structure.
+
+    METIS is deterministic, so a cached ordering is the one it would compute; a missing, unreadable or
+    inconsistent entry is recomputed, and a cache that cannot be written is skipped silently (it only saves
+    time). Entries are written atomically (temporary file, then rename)."""
+    import hashlib
+
+    folder = order_cache_dir() if G.nnz >= _CACHED_ORDER_MIN_NNZ else None
+    if folder is None:
+        return np.asarray(compute(), np.int64)
+    digest = hashlib.sha1()
+    digest.update(np.asarray(G.shape, np.int64).tobytes())
+    digest.update(np.ascontiguousarray(G.indptr, np.int64).tobytes())
+    digest.update(np.ascontiguousarray(G.indices, np.int64).tobytes())
+    path = folder / f"metis-nd-{digest.hexdigest()}.npy"
+    n = G.shape[0]
+    try:
+        perm = np.load(path, allow_pickle=False)
+        if perm.shape == (n,) and np.array_equal(np.sort(perm), np.arange(n)):
+            return perm.astype(np.int64)
+    except (OSError, ValueError):
+        pass
+    perm = np.asarray(compute(), np.int64)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
+        np.save(tmp, perm, allow_pickle=False)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    return perm
 
 
 def _cholmod(A: sp.csr_matrix, n: int):

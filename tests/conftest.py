@@ -16,6 +16,16 @@ from nric import shapes
 # Small tensor ops on a 2-core machine are faster single-threaded (see benchmarks/bench_threads.py).
 torch.set_num_threads(1)
 
+# The solver caches METIS orderings on disk; the tests (and the CLI processes they start) use a cache of their
+# own, removed at exit, instead of the user's.
+if "NRIC_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
+    import tempfile
+
+    os.environ["NRIC_CACHE_DIR"] = _TEST_CACHE = tempfile.mkdtemp(prefix="nric-test-cache-")
+    atexit.register(shutil.rmtree, _TEST_CACHE, ignore_errors=True)
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("NRIC_SHARED_DATA", REPO.parent / "shared" / "data"))
 

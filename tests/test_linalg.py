@@ -106,3 +106,30 @@ def test_nested_dissection_order_is_a_permutation_and_keeps_groups_together():
     perm = nested_dissection_order(A, groups)
     np.testing.assert_array_equal(np.sort(perm), np.arange(n))
     assert np.all(np.diff(groups[perm].reshape(-1, 3), axis=1) == 0)
+
+
+def test_large_orderings_are_cached_on_disk_and_recomputed_when_damaged(tmp_path, monkeypatch):
+    pytest.importorskip("pymetis")
+    import nric.linalg as linalg
+
+    monkeypatch.setenv("NRIC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(linalg, "_CACHED_ORDER_MIN_NNZ", 1)
+    A = _laplacian_2d(15)
+    first = nested_dissection_order(A)
+    files = list((tmp_path / "cache").glob("metis-nd-*.npy"))
+    assert len(files) == 1
+    np.testing.assert_array_equal(np.load(files[0]), first)  # METIS is deterministic: the cache holds its result
+    import pymetis
+
+    def no_metis(*args, **kwargs):
+        raise AssertionError("METIS ran although the ordering is cached")
+
+    with monkeypatch.context() as patched:
+        patched.setattr(pymetis, "nested_dissection", no_metis)
+        np.testing.assert_array_equal(nested_dissection_order(A), first)
+    files[0].write_bytes(b"not an array")
+    np.testing.assert_array_equal(nested_dissection_order(A), first)  # a damaged entry is recomputed
+    np.testing.assert_array_equal(np.load(files[0]), first)
+    monkeypatch.setenv("NRIC_CACHE_DIR", "off")
+    assert linalg.order_cache_dir() is None
+    np.testing.assert_array_equal(nested_dissection_order(A), first)
