@@ -312,6 +312,7 @@ def nested_dissection_order(A: sp.spmatrix, groups=None):
 # Orderings of graphs from this many edges are kept on disk (METIS takes 0.7 s for finger K = 4 and 1.6 s for
 # plate4SD K = 14; a repeated run on the same meshes and K reads them back in milliseconds).
 _CACHED_ORDER_MIN_NNZ = 200_000
+_CACHED_ORDERS_KEPT = 64  # at most this many orderings on disk (about 0.7 MB each for finger K = 8)
 
 
 def order_cache_dir():
@@ -355,6 +356,9 @@ def _cached_order(G: sp.csr_matrix, compute):
         tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
         np.save(tmp, perm, allow_pickle=False)
         os.replace(tmp, path)
+        entries = sorted(folder.glob("metis-nd-*.npy"), key=lambda f: f.stat().st_mtime)
+        for old in entries[:-_CACHED_ORDERS_KEPT]:  # a bounded cache: the least recently written go
+            old.unlink(missing_ok=True)
     except OSError:
         pass
     return perm

@@ -130,6 +130,10 @@ def test_large_orderings_are_cached_on_disk_and_recomputed_when_damaged(tmp_path
     files[0].write_bytes(b"not an array")
     np.testing.assert_array_equal(nested_dissection_order(A), first)  # a damaged entry is recomputed
     np.testing.assert_array_equal(np.load(files[0]), first)
+    monkeypatch.setattr(linalg, "_CACHED_ORDERS_KEPT", 2)
+    for k in (16, 17, 18):
+        nested_dissection_order(_laplacian_2d(k))
+    assert len(list((tmp_path / "cache").glob("metis-nd-*.npy"))) == 2  # bounded
     monkeypatch.setenv("NRIC_CACHE_DIR", "off")
     assert linalg.order_cache_dir() is None
     np.testing.assert_array_equal(nested_dissection_order(A), first)
