@@ -183,45 +183,31 @@ class SPDSolver:
         n = A.shape[0]
         lower = sp.tril(A, format="csc")
         lower.sort_indices()
-        sym = self._symbolic
-        data = lower.data
-        if sym is not None and sym[0] == n and not (np.array_equal(sym[1], lower.indptr)
-                                                    and np.array_equal(sym[2], lower.indices)):
+        sym = self._symbolic if self._symbolic is not None and self._symbolic[0] == n else None
+        if sym is not None and np.array_equal(sym[1], lower.indptr) and np.array_equal(sym[2], lower.indices):
+            data = lower.data
+        else:
             # Sparse sums drop entries that cancel to zero, so a matrix of a fixed structure can arrive with
-            # a few entries missing: embed it into the analysed pattern rather than analyse again (a new
-            # analysis costs time, and an ordering made for a thinner pattern costs fill: 70 % longer
-            # factorisations seen on plate4SD K = 14). A pattern that is not contained grows the analysed one.
-            data = self._embed(lower, sym)
-            if data is None:
-                keys = np.union1d(sym[5], _csc_keys(lower))
+            # a few entries missing: embed it into the analysed (or the expected) pattern rather than analyse
+            # again (a new analysis costs time, and an ordering made for a thinner pattern costs fill: 70 %
+            # longer factorisations seen on plate4SD K = 14). A pattern not contained grows the analysed one.
+            expected = self._expected if self._expected is not None and self._expected.shape[0] == n else None
+            base = sym[5] if sym is not None else (_csc_keys(expected) if expected is not None else None)
+            data = self._embed(lower, base) if base is not None else None
+            if data is None or sym is None:
+                keys = base if data is not None else (
+                    _csc_keys(lower) if base is None else np.union1d(base, _csc_keys(lower)))
                 cols, rows = np.divmod(keys, n)
-                union = sp.csc_matrix((np.zeros(len(keys)), (rows, cols)), shape=(n, n))
-                union.sort_indices()
-                self._symbolic = sym = None
-                lower = union
-                data = self._embed(sp.tril(A, format="csc"), (n, union.indptr, union.indices, None, None, keys))
-        if (sym is None or sym[0] != n) and self._expected is not None and self._expected.shape[0] == n:
-            # analyse the expected structure (which later values may fill), holding these values
-            expected = self._expected
-            keys = _csc_keys(expected)
-            data = self._embed(lower, (n, expected.indptr, expected.indices, None, None, keys))
-            if data is None:  # more than expected: analyse the union
-                keys = np.union1d(keys, _csc_keys(lower))
-                cols, rows = np.divmod(keys, n)
-                expected = sp.csc_matrix((np.zeros(len(keys)), (rows, cols)), shape=(n, n))
-                expected.sort_indices()
-                data = self._embed(lower, (n, expected.indptr, expected.indices, None, None, keys))
-            lower = expected
-        if sym is None or sym[0] != n:
-            cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(lower.indptr))
-            S = cvxopt.spmatrix(np.asarray(data, np.float64), lower.indices.astype(np.int64), cols, (n, n))
-            cholmod.options["supernodal"] = 2
-            if self.ordering is not None and len(self.ordering) == n:
-                F = cholmod.symbolic(S, p=cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i"))
-            else:
-                F = cholmod.symbolic(S)
-            self._symbolic = sym = (n, lower.indptr.copy(), lower.indices.copy(), S, F, _csc_keys(lower))
-            self._embedding = None
+                pattern = sp.csc_matrix((np.zeros(len(keys)), (rows, cols)), shape=(n, n))
+                pattern.sort_indices()
+                data = self._embed(lower, keys)
+                S = cvxopt.spmatrix(data, pattern.indices.astype(np.int64), cols, (n, n))
+                cholmod.options["supernodal"] = 2
+                if self.ordering is not None and len(self.ordering) == n:
+                    F = cholmod.symbolic(S, p=cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i"))
+                else:
+                    F = cholmod.symbolic(S)
+                self._symbolic = sym = (n, pattern.indptr, pattern.indices, S, F, keys)
         S, F = sym[3], sym[4]
         S.V = cvxopt.matrix(np.asarray(data, np.float64))
         cholmod.options["supernodal"] = 2
@@ -231,19 +217,21 @@ class SPDSolver:
             raise NotPositiveDefiniteError(f"CHOLMOD: not positive definite (column {exc})") from None
         return _CvxoptFactor(F)
 
-    def _embed(self, lower, sym):
-        """Values of ``lower`` (csc, sorted) scattered into the analysed pattern ``sym``, or None if some
-        entry lies outside it. The map is cached for the last such pattern (it recurs every iteration)."""
-        cache = getattr(self, "_embedding", None)
-        if cache is not None and np.array_equal(cache[0], lower.indptr) and np.array_equal(cache[1], lower.indices):
+    def _embed(self, lower, keys):
+        """Values of ``lower`` (csc, sorted) scattered into the pattern with sorted entry keys ``keys`` (see
+        :func:`_csc_keys`), or None if some entry lies outside it. The map is cached for the last pattern of
+        ``lower`` (it recurs every iteration)."""
+        cache = self._embedding
+        if cache is not None and cache[3] is keys and np.array_equal(cache[0], lower.indptr) and np.array_equal(
+                cache[1], lower.indices):
             slots = cache[2]
         else:
-            keys = _csc_keys(lower)
-            slots = np.searchsorted(sym[5], keys)
-            if np.any(slots >= len(sym[5])) or not np.array_equal(sym[5][np.minimum(slots, len(sym[5]) - 1)], keys):
+            own = _csc_keys(lower)
+            slots = np.searchsorted(keys, own)
+            if np.any(slots >= len(keys)) or not np.array_equal(keys[np.minimum(slots, len(keys) - 1)], own):
                 return None
-            self._embedding = (lower.indptr.copy(), lower.indices.copy(), slots)
-        data = np.zeros(len(sym[5]))
+            self._embedding = (lower.indptr.copy(), lower.indices.copy(), slots, keys)
+        data = np.zeros(len(keys))
         data[slots] = lower.data
         return data
 
