@@ -157,3 +157,13 @@ def pytest_terminal_summary(terminalreporter):
         write(f"{r['case']:<42} {r['n_vertices']:>6} {r['K']:>3} {'yes' if r['success'] else 'no':>3} "
               f"{r['iterations']:>4} {r['factorizations']:>5} {r['time_s']:>8.2f} {r['max_G']:>8.1e} "
               f"{r['bending_ratio']:>8.2g} {check:>8}  {r['message'][:70]}")
+
+
+def assert_one_line_error(code, err, program, *fragments):
+    """A user error from a command-line tool: exit code 2 and exactly one line ``<program>: error: ...`` holding
+    every fragment, no traceback."""
+    assert code == 2 and "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"{program}: error: "), err
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])

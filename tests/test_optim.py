@@ -42,6 +42,19 @@ class Rosenbrock:
         return f, g, H
 
 
+def unit_norm_constraints(x, dim, order):
+    """``|x_i|^2 - 1`` for the points ``x_i`` in R^dim of ``x``, and for ``order=1`` its Jacobian."""
+    c = np.sum(x.reshape(-1, dim) ** 2, axis=1) - 1.0
+    if order == 0:
+        return c
+    rows = np.repeat(np.arange(len(c)), dim)
+    return c, sp.csr_matrix((2.0 * x, (rows, np.arange(len(x)))), shape=(len(c), len(x)))
+
+
+def unit_norm_constraint_hessian(lam, dim):
+    return sp.diags(np.repeat(2.0 * np.asarray(lam), dim), format="csr")
+
+
 class CircleQuartic:
     """``1/2 x.Ax + b.x + 1/4 sum x^4`` with ``A`` tridiagonal SPD, subject to ``x_{2i}^2 + x_{2i+1}^2 = 1``."""
 
@@ -68,14 +81,10 @@ class CircleQuartic:
         return f, g, (self.A + sp.diags(3 * x ** 2)).tocsr()
 
     def constraints(self, x, order):
-        c = np.sum(x.reshape(-1, 2) ** 2, axis=1) - 1.0
-        if order == 0:
-            return c
-        rows = np.repeat(np.arange(self.m), 2)
-        return c, sp.csr_matrix((2 * x, (rows, np.arange(self.n))), shape=(self.m, self.n))
+        return unit_norm_constraints(x, 2, order)
 
     def constraint_hessian(self, x, lam):
-        return sp.diags(np.repeat(2.0 * np.asarray(lam), 2), format="csr")
+        return unit_norm_constraint_hessian(lam, 2)
 
 
 class LogBarrier:
@@ -540,15 +549,10 @@ class SphereProjection:
         return f, self.s * d, sp.identity(self.n, format="csr") * self.s
 
     def constraints(self, x, order):
-        X = x.reshape(-1, 3)
-        c = np.einsum("ij,ij->i", X, X) - 1.0
-        if order == 0:
-            return c
-        rows = np.repeat(np.arange(self.m), 3)
-        return c, sp.csr_matrix((2.0 * x, (rows, np.arange(self.n))), shape=(self.m, self.n))
+        return unit_norm_constraints(x, 3, order)
 
     def constraint_hessian(self, x, lam):
-        return sp.diags(np.repeat(2.0 * np.asarray(lam), 3), format="csr")
+        return unit_norm_constraint_hessian(lam, 3)
 
 
 def test_kkt_newton_reaches_the_known_solution_and_multipliers():

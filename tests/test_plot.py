@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import import_cli
+from conftest import assert_one_line_error, import_cli
 
 from nric import shapes
 from nric.io import save_mesh
@@ -27,11 +27,7 @@ def _run(capsys, *argv):
 
 
 def _one_line_error(code, err, *fragments):
-    assert code == 2 and "Traceback" not in err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("nric: error: "), err
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
+    assert_one_line_error(code, err, "nric", *fragments)
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import types
 
 import numpy as np
 import pytest
-from conftest import REPO, import_cli, procedural_meshes
+from conftest import REPO, assert_one_line_error, import_cli, procedural_meshes
 
 from nric import shapes
 from nric.coords import to_nric
@@ -269,11 +269,7 @@ def test_screenshot_of_a_frame_folder_reads_the_energy_from_the_report(tmp_path,
 
 
 def _one_line_error(code, err, *fragments):
-    assert code == 2 and "Traceback" not in err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("nric-view: error: "), err
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
+    assert_one_line_error(code, err, "nric-view", *fragments)
 
 
 def test_view_command_errors(tmp_path, capsys):
