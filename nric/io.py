@@ -492,6 +492,7 @@ _OBJ_TAG = re.compile(r"^[ \t]*(v|f)[ \t]", re.M)
 _OBJ_VERTEX = re.compile(r"^[ \t]*v[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)", re.M)
 _OBJ_FACE = re.compile(r"^[ \t]*f[ \t]+(\S+)[ \t]+(\S+)[ \t]+(\S+)[ \t]*(\S*)", re.M)
 _OBJ_FACE_LINE = re.compile(r"^[ \t]*f[ \t]([^\n]*)", re.M)
+_OBJ_TOKEN = re.compile(r"[^ \t\r]+")
 
 
 def _read_obj(path: Path, name: str):
@@ -532,15 +533,21 @@ def _read_obj(path: Path, name: str):
 
 def _obj_raise_non_triangle(text: str, name: str):
     # Error path only: find the first 'f' line without exactly three vertices, with its line number.
+    # Tokens are what the face pattern reads: runs of characters other than spaces and tabs (str.split would
+    # also split at other Unicode whitespace, such as the control character 0x1f, which the pattern does not).
     lines = _OBJ_FACE_LINE.findall(text)
-    sizes = np.array([len(line.split()) for line in lines])
-    f = int(np.flatnonzero(sizes != 3)[0])
+    sizes = np.array([len(_OBJ_TOKEN.findall(line)) for line in lines])
+    bad = np.flatnonzero(sizes != 3)
+    if len(bad):
+        f, problem = int(bad[0]), f"has {int(sizes[bad[0]])} vertices; expected triangles " \
+                                   f"({len(bad)} non-triangle faces)"
+    else:  # three tokens, but not three whitespace-separated tokens as the pattern reads them
+        f = next(i for i, line in enumerate(lines) if not _OBJ_FACE.match("f " + line)
+                 or _OBJ_FACE.match("f " + line).group(4))
+        problem = "is not three vertex indices separated by spaces or tabs"
     match = next(itertools.islice(_OBJ_FACE_LINE.finditer(text), f, f + 1))
     line_no = text.count("\n", 0, match.start()) + 1
-    raise MeshValidationError(
-        f"{name}: face {f} (line {line_no}: 'f {lines[f].strip()}') has {int(sizes[f])} vertices; "
-        f"expected triangles ({int((sizes != 3).sum())} non-triangle faces)"
-    )
+    raise MeshValidationError(f"{name}: face {f} (line {line_no}: {('f ' + lines[f].strip())!r}) {problem}")
 
 
 _OFF_LINE = re.compile(r"^[ \t]*(\S[^\n]*?)[ \t\r]*$", re.M)

@@ -145,6 +145,18 @@ def test_quad_face_is_refused_before_triangulation(tmp_path, suffix):
         load_mesh(path)
 
 
+@pytest.mark.parametrize("face, problem", [
+    ("f 1 2\x1f3", "has 2 vertices"),  # str.split() would see three tokens here: the pattern sees two
+    ("f 1\x1f 2 3", "is not three vertex indices separated by spaces or tabs"),
+])
+def test_obj_faces_with_other_whitespace_are_named(tmp_path, face, problem):
+    # Found by the fuzz test: a control character that Python counts as whitespace ended in an IndexError.
+    path = tmp_path / "c.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n" + face + "\n", encoding="utf-8")
+    with pytest.raises(MeshValidationError, match=rf"c\.obj: face 1 \(line 5: .*\) {problem}"):
+        load_mesh(path)
+
+
 def test_nan_and_inf_coordinates_are_refused(tmp_path):
     V, F = _square()
     for bad in (np.nan, np.inf):
