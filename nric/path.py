@@ -190,6 +190,13 @@ class NRICPathProblem(PathProblem):
     z_held : (2 * n_edges,) array, optional
     """
 
+    # From an infeasible start (the linear blend) Newton's first step takes zero multipliers, so H_L is the
+    # energy's Hessian. The least-squares multipliers fit the gradient there, and the constraint curvature they
+    # weight made the first KKT matrix indefinite along the constraints: finger K = 4 took 8 iterations and 11
+    # factorisations (3 failed, then a shift) instead of 6 and 6; plate at bending ratio 1e-9, 25 and 47
+    # instead of 5 and 5. From a feasible start (a path of meshes, a converged path) least squares is right.
+    start_multipliers = "auto"
+
     def __init__(self, topo: Topology, energy, z_start, z_end, n_steps: int, constraints=None, free=None,
                  z_held=None):
         self.topo = topo

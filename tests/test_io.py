@@ -198,7 +198,7 @@ def test_zero_area_face_is_refused_at_any_scale(scale):
     f = 4
     i, j, k = F[f]
     W[k] = 0.25 * W[i] + 0.75 * W[j]  # collinear corners: the face collapses
-    with pytest.raises(MeshValidationError, match=rf"face \d+ .*has zero area"):
+    with pytest.raises(MeshValidationError, match=r"face \d+ .*has zero area"):
         validate_mesh(W, F)
 
 

@@ -674,3 +674,37 @@ def test_kkt_newton_analyses_the_structure_once_although_entries_start_at_zero(m
     assert result.success, result.message
     assert result.nit >= 3
     assert sizes.count(problem.n) == 1
+
+
+def test_kkt_newton_recovers_from_a_rejected_watchdog_excursion():
+    # From zero multipliers the circle problem's watchdog takes full Newton steps up to f = 833 and returns to
+    # the saved point. The merit penalty that excursion's multipliers had raised used to stay: short steps
+    # followed and the stall test stopped the solve as "no progress".
+    problem = CircleQuartic(20)
+    x0 = problem.start()
+    result = kkt_newton(problem, x0, lam0="zero", warn=False)
+    assert result.success, result.message
+    assert max(h["f"] for h in result.stats.history) > 100.0  # the excursion happened
+    reference = kkt_newton(problem, x0, lam0="least-squares")
+    np.testing.assert_allclose(result.x, reference.x, rtol=0, atol=1e-8)
+
+
+def test_kkt_newton_start_multipliers():
+    problem = CircleQuartic(5)
+    x0 = problem.start()
+    zero = kkt_newton(problem, x0, lam0="zero", max_iter=0, warn=False)
+    assert np.all(zero.lam == 0.0)
+    auto = kkt_newton(problem, x0, lam0="auto", max_iter=0, warn=False)  # off the circles: zero
+    assert np.all(auto.lam == 0.0)
+    on_circles = x0 / 1.2
+    auto = kkt_newton(problem, on_circles, lam0="auto", max_iter=0, warn=False)
+    np.testing.assert_array_equal(auto.lam, kkt_newton(problem, on_circles, max_iter=0, warn=False).lam)
+    assert np.abs(auto.lam).max() > 0
+    lsq = kkt_newton(problem, x0, max_iter=0, warn=False)  # the default for a problem without a preference
+    _, g = problem.objective(x0, 1)
+    _, J = problem.constraints(x0, 1)
+    np.testing.assert_allclose(lsq.lam, np.linalg.lstsq(J.T.toarray(), g, rcond=None)[0], rtol=1e-3)
+    with pytest.raises(NRICError, match=r"lam0 must be an array of shape \(5,\), 'least-squares', 'zero' or 'auto'"):
+        kkt_newton(problem, x0, lam0="ones")
+    with pytest.raises(NRICError, match=r"lam0 must have shape \(m,\) = \(5,\)"):
+        kkt_newton(problem, x0, lam0=np.zeros(4))

@@ -70,8 +70,14 @@ def kkt_newton(
     problem : object following :mod:`nric.optim.problem`
     x0 : (n,) float array
         Start; need not be feasible.
-    lam0 : (m,) float array, optional
-        Start multipliers; default: least-squares estimate from ``grad f(x0)``.
+    lam0 : (m,) float array, or "least-squares", "zero" or "auto", optional
+        Start multipliers. Default: the problem's ``start_multipliers`` attribute if it has one, else
+        ``"least-squares"``, the estimate from ``grad f(x0)`` (exact at a KKT point). At an infeasible start that
+        estimate fits a gradient far from stationarity, and the constraint curvature it weights can make
+        ``H_L`` indefinite; from ``"zero"`` the first step is the SQP step with ``H_L = H_f``. ``"auto"``:
+        least squares if the start is feasible (``max |c(x0)| <= 1e4 tol_constraint``), else zero. NRIC path
+        problems choose ``"auto"`` (finger K = 4 from the linear blend: 6 iterations and factorisations instead
+        of 8 and 11, three of them failed, and a shift; a converged path given as start stays converged).
     tol_constraint : float
         Stop once ``max |c| <= tol_constraint`` and ...
     tol_optimality : float
@@ -115,8 +121,19 @@ def kkt_newton(
     projector = _MultiplierProjector(spd.backend) if m else None
     if m:
         projector.update(J)
-    lam = projector.least_squares(J, g) if (lam0 is None and m) else (
-        np.zeros(m) if lam0 is None else np.array(lam0, dtype=np.float64))
+    if lam0 is None:
+        lam0 = getattr(problem, "start_multipliers", "least-squares")
+    if isinstance(lam0, str):
+        if lam0 not in ("least-squares", "zero", "auto"):
+            raise NRICError(f"kkt_newton: lam0 must be an array of shape ({m},), 'least-squares', 'zero' or "
+                            f"'auto', got {lam0!r}")
+        if lam0 == "auto":
+            lam0 = "least-squares" if float(np.abs(c).max(initial=0.0)) <= 1e4 * tol_constraint else "zero"
+        lam = projector.least_squares(J, g) if (m and lam0 == "least-squares") else np.zeros(m)
+    else:
+        lam = np.array(lam0, dtype=np.float64)
+        if lam.shape != (m,):
+            raise NRICError(f"kkt_newton: lam0 must have shape (m,) = ({m},), got {np.shape(lam0)}")
     scale = max(float(np.abs(g).max(initial=0.0)), abs(f) / max(float(np.abs(x).max(initial=0.0)), 1e-300))
     scale = scale if scale > 0 else 1.0
     noise = _Noise(m, c)
@@ -227,7 +244,7 @@ def kkt_newton(
             # _WATCHDOG steps that the merit has fallen below the saved point's; otherwise return there and
             # take the cut step (Chamberlain, Powell, Lemarechal, Pedersen 1982). Seen membrane-dominated:
             # step lengths of 2e-4 for 20 iterations, where full steps converge in four.
-            watch = {"state": (x, f, g, H, c, J, lam), "cut_step": accepted, "lam_cut": lam_new,
+            watch = {"state": (x, f, g, H, c, J, lam), "cut_step": accepted, "lam_cut": lam_new, "nu": nu,
                      "f0": f, "c1": float(np.abs(c).sum()), "slope": newton[2], "left": _WATCHDOG,
                      "residuals": (viol, opt)}
             accepted = (newton[0], 1.0)
@@ -265,6 +282,11 @@ def kkt_newton(
                 if watch["left"] <= 0 or not np.isfinite(phi_new):
                     x, f, g, H, c, J, lam = watch["state"]
                     cut_step, lam_new = watch["cut_step"], watch["lam_cut"]
+                    # The merit penalty goes back with the point: raised by the rejected excursion's multipliers,
+                    # it held every later step to tiny lengths until the stall test gave up (the circle problem
+                    # from zero multipliers). Its merits stay in the stall window: dropping them measured 14 ->
+                    # 20 iterations on slivers of aspect 1e4 and let a hopeless case run to max_iter.
+                    nu = watch["nu"]
                     watch, watchdog_pause = None, _WATCHDOG
                     if m:
                         projector.update(J)
