@@ -542,8 +542,8 @@ def _obj_raise_non_triangle(text: str, name: str):
         f, problem = int(bad[0]), f"has {int(sizes[bad[0]])} vertices; expected triangles " \
                                    f"({len(bad)} non-triangle faces)"
     else:  # three tokens, but not three whitespace-separated tokens as the pattern reads them
-        f = next(i for i, line in enumerate(lines) if not _OBJ_FACE.match("f " + line)
-                 or _OBJ_FACE.match("f " + line).group(4))
+        f = next((i for i, line in enumerate(lines) if not _OBJ_FACE.match("f " + line)
+                  or _OBJ_FACE.match("f " + line).group(4)), 0)
         problem = "is not three vertex indices separated by spaces or tabs"
     match = next(itertools.islice(_OBJ_FACE_LINE.finditer(text), f, f + 1))
     line_no = text.count("\n", 0, match.start()) + 1

@@ -285,7 +285,7 @@ def kkt_newton(
                     # The merit penalty goes back with the point: raised by the rejected excursion's multipliers,
                     # it held every later step to tiny lengths until the stall test gave up (the circle problem
                     # from zero multipliers). Its merits stay in the stall window: dropping them measured 14 ->
-                    # 20 iterations on slivers of aspect 1e4 and let a hopeless case run to max_iter.
+                    # 20 iterations on slivers of aspect 1e4.
                     nu = watch["nu"]
                     watch, watchdog_pause = None, _WATCHDOG
                     if m:
