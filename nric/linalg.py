@@ -240,7 +240,12 @@ class SPDSolver:
         if self.ordering is not None and len(self.ordering) == n and self._perm is None:
             self._perm = self.ordering
         if self._perm is None or len(self._perm) != n:
-            lu = _superlu_symmetric(A.tocsc(), "MMD_AT_PLUS_A")
+            expected = self._expected if self._expected is not None and self._expected.shape[0] == n else None
+            # The ordering is made for the structure the coming matrices share, as for CHOLMOD: explicit zeros
+            # where the expected pattern has entries that this matrix lacks (a Hessian of L at zero
+            # multipliers has none of the constraint terms; ordered without them, plate121 K = 14 took 3.8 s
+            # per factorisation instead of 0.3 s).
+            lu = _superlu_symmetric(_with_structure(A.tocsc(), expected), "MMD_AT_PLUS_A")
             # perm_c maps original column j to position perm_c[j]; the symmetric reordering that
             # reproduces it is its inverse.
             self._perm = np.argsort(lu.perm_c)
@@ -261,6 +266,21 @@ class _CvxoptFactor:
         B = cvxopt.matrix(np.ascontiguousarray(b, dtype=np.float64))
         cholmod.solve(self.factor, B)
         return np.array(B).reshape(np.shape(b))
+
+
+def _with_structure(A: sp.csc_matrix, lower) -> sp.csc_matrix:
+    """``A`` (symmetric, both triangles) stored on the union of its structure and that of the symmetric matrix
+    whose lower triangle is ``lower`` (explicit zeros there); ``A`` itself when ``lower`` is None."""
+    if lower is None:
+        return A
+    A = A.tocsc()
+    A.sort_indices()
+    ones = sp.csc_matrix((np.ones(lower.nnz), lower.indices, lower.indptr), shape=lower.shape)
+    union = (abs(A) + ones + ones.T).tocsc()  # positive sums: no entry cancels
+    union.sort_indices()
+    data = np.zeros(union.nnz)
+    data[np.searchsorted(_csc_keys(union), _csc_keys(A))] = A.data
+    return sp.csc_matrix((data, union.indices, union.indptr), shape=A.shape)
 
 
 def _csc_keys(M: sp.csc_matrix) -> np.ndarray:

@@ -96,6 +96,21 @@ def test_cvxopt_expected_pattern_is_analysed_from_the_first_factorisation():
     assert solver._symbolic[4] is analysed
 
 
+def test_superlu_orders_for_the_expected_pattern_not_the_first_matrix():
+    # The Hessian of L at zero multipliers lacks every constraint term; an ordering made for that thinner
+    # graph cost the SuperLU fallback 3.8 s instead of 0.3 s per factorisation on plate121 K = 14.
+    A = _laplacian_2d(12)
+    first = sp.diags(A.diagonal()).tocsr()  # all coupling missing
+    solver = SPDSolver("superlu")
+    solver.expect_pattern(A)
+    b = np.ones(A.shape[0])
+    np.testing.assert_allclose(first @ solver.factorize(first).solve(b), b, atol=1e-12)
+    reference = SPDSolver("superlu")
+    reference.factorize(A)
+    np.testing.assert_array_equal(solver._perm, reference._perm)
+    np.testing.assert_allclose(A @ solver.factorize(A).solve(b), b, atol=1e-11)
+
+
 def test_nested_dissection_order_is_a_permutation_and_keeps_groups_together():
     pytest.importorskip("pymetis")
     A = _laplacian_2d(9)
