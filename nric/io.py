@@ -539,11 +539,11 @@ def _obj_raise_non_triangle(text: str, name: str):
     sizes = np.array([len(_OBJ_TOKEN.findall(line)) for line in lines])
     bad = np.flatnonzero(sizes != 3)
     if len(bad):
-        f, problem = int(bad[0]), f"has {int(sizes[bad[0]])} vertices; expected triangles " \
-                                   f"({len(bad)} non-triangle faces)"
+        f = int(bad[0])
+        problem = f"has {int(sizes[f])} vertices; expected triangles ({len(bad)} non-triangle faces)"
     else:  # three tokens, but not three whitespace-separated tokens as the pattern reads them
-        f = next((i for i, line in enumerate(lines) if not _OBJ_FACE.match("f " + line)
-                  or _OBJ_FACE.match("f " + line).group(4)), 0)
+        parsed = [_OBJ_FACE.match("f " + line) for line in lines]
+        f = next((i for i, m in enumerate(parsed) if m is None or m.group(4)), 0)
         problem = "is not three vertex indices separated by spaces or tabs"
     match = next(itertools.islice(_OBJ_FACE_LINE.finditer(text), f, f + 1))
     line_no = text.count("\n", 0, match.start()) + 1
