@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import shutil
 import sys
 import tempfile
@@ -66,8 +67,8 @@ def add_parsers(subparsers) -> None:
                         "coordinates (default: 4 units in the last place of the file's precision; 0: only "
                         "exactly collinear faces)")
     p.add_argument("--start-from", type=Path, default=None, metavar="DIR",
-                   help="start from the frames of an earlier run (DIR/frame_*.ply, K + 1 of them): a converged "
-                        "path restarts in 0-1 iterations")
+                   help="start from the frames of an earlier run (those DIR/report.json lists, else "
+                        "DIR/frame_N.ply or .obj; K + 1 of them): a converged path restarts in 0-1 iterations")
     p.add_argument("--full", action="store_true",
                    help="solve for every edge; by default edges equal in A and B beyond a buffer of --skip-rings "
                         "vertex rings around those that differ are held at their common value")
@@ -82,7 +83,8 @@ def add_parsers(subparsers) -> None:
                         "lengths), only the dihedral angles are solved for")
     p.add_argument("--format", choices=("ply", "obj"), default="ply", help="frame file format (ply)")
     p.add_argument("--report", type=Path, default=None, help="report file (default DIR/report.json)")
-    p.add_argument("--force", action="store_true", help="replace a non-empty output folder")
+    p.add_argument("--force", action="store_true",
+                   help="replace a non-empty output folder (the old one is removed only once the new one is in place)")
     p.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
 
 
@@ -113,6 +115,57 @@ class _Progress:
         if self.enabled and self.drawn and self.tty:
             sys.stderr.write("\n")
             sys.stderr.flush()
+
+
+FRAME_NAME = re.compile(r"frame_(\d+)\.(ply|obj)")
+
+
+def start_frame_files(folder: Path, n_steps: int) -> list[Path]:
+    """The K + 1 frames of an earlier run in ``folder``, in path order.
+
+    The run's ``report.json`` lists its frames; without one, only names ``frame_<number>.ply|obj`` count (a
+    screenshot ``frame_preview.png`` or a plot beside the frames is not a frame), ordered by their number.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise UserError(f"--start-from {folder}: expected the folder of an earlier run, found "
+                        f"{'a file' if folder.exists() else 'nothing'}")
+    names = None
+    report = folder / "report.json"
+    if report.is_file():
+        try:
+            listed = json.loads(report.read_text()).get("frames")
+        except (OSError, ValueError, AttributeError) as exc:
+            raise UserError(f"--start-from {folder}: cannot read {report}: {exc}") from exc
+        if isinstance(listed, list) and all(isinstance(n, str) and FRAME_NAME.fullmatch(n) for n in listed):
+            names = listed
+    if names is None:
+        matches = [(m, p.name) for p in folder.iterdir() if (m := FRAME_NAME.fullmatch(p.name))]
+        names = [name for m, name in sorted(matches, key=lambda item: int(item[0].group(1)))]
+    if len(names) != n_steps + 1:
+        raise UserError(f"--start-from {folder}: expected {n_steps + 1} frames (one per shape of -K {n_steps}), "
+                        f"found {len(names)} ({'listed in report.json' if report.is_file() else 'frame_N.ply/.obj'})")
+    return [folder / name for name in names]
+
+
+def replace_folder(new: Path, out: Path) -> None:
+    """Rename the finished folder ``new`` to ``out``, replacing an old ``out`` without a moment where neither exists.
+
+    The old folder is moved aside first and deleted only once the new one is in place, so a crash in between leaves
+    the old results (under ``.<name>.old-*``) rather than nothing; a failed rename puts the old one back.
+    """
+    if not out.exists():
+        new.rename(out)
+        return
+    aside = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+    aside.rmdir()  # mkdtemp made a unique name; rename needs it free
+    out.rename(aside)
+    try:
+        new.rename(out)
+    except BaseException:
+        aside.rename(out)
+        raise
+    shutil.rmtree(aside, ignore_errors=True)
 
 
 def _check_output_folder(out: Path, inputs, force: bool) -> None:
@@ -152,26 +205,18 @@ def handle_interpolate(args) -> int:
 
     from nric.errors import ConvergenceWarning
     from nric.geodesic import interpolate
-    from nric.io import atomic_write, check_output_path, load_mesh, save_mesh
-    from nric.topology import check_same_connectivity
+    from nric.io import atomic_write, check_output_path, load_meshes, save_mesh
 
-    A, F_a = load_mesh(args.mesh_a, degenerate_rtol=args.degenerate_tol)
-    B, F_b = load_mesh(args.mesh_b, degenerate_rtol=args.degenerate_tol)
-    check_same_connectivity(F_a, F_b, len(A), len(B), names=(str(args.mesh_a), str(args.mesh_b)))
+    # load_meshes is the one place that checks files against each other: A, B and the frames of --start-from
+    # (each against A, so a mismatch names both files).
+    start_frames = start_frame_files(args.start_from, args.steps) if args.start_from is not None else []
+    meshes, F_a = load_meshes([args.mesh_a, args.mesh_b, *start_frames], degenerate_rtol=args.degenerate_tol)
+    A, B = meshes[0], meshes[1]
+    start = meshes[2:] if start_frames else args.start
     if args.report is not None:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         check_output_path(args.report, inputs=inputs)
 
-    start = args.start
-    if args.start_from is not None:
-        frames = sorted(Path(args.start_from).glob("frame_*.*")) if Path(args.start_from).is_dir() else []
-        if len(frames) != args.steps + 1:
-            raise UserError(f"--start-from {args.start_from}: expected {args.steps + 1} frame_*.ply/.obj files "
-                            f"(one per shape of -K {args.steps}), found {len(frames)}")
-        from nric.io import load_meshes
-
-        start, F_start = load_meshes(frames)
-        check_same_connectivity(F_a, F_start, len(A), start.shape[1], names=(str(args.mesh_a), str(frames[0])))
     solver = _SOLVERS[args.solver]
     label = args.method if args.method != "geodesic" else f"geodesic/{solver}"
     progress = _Progress(not args.no_progress and log.getEffectiveLevel() <= logging.INFO, label)
@@ -201,9 +246,7 @@ def handle_interpolate(args) -> int:
         report["frames"] = [f"frame_{k:0{digits}d}.{args.format}" for k in range(len(result.vertices))]
         if args.report is None:
             (tmp / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
+        replace_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

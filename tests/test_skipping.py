@@ -130,7 +130,7 @@ def test_cli_skip_options(tmp_path, capsys):
     report = json.loads((tmp_path / "again" / "report.json").read_text())
     assert report["iterations"] <= 1 and report["settings"]["start"] == "frames"
     code, _, err = run(capsys, "interpolate", a, b, "-K", 3, "--out", tmp_path / "x", "--start-from", out)
-    assert code == 2 and "expected 4 frame_" in err
+    assert code == 2 and "expected 4 frames" in err
     code, _, err = run(capsys, "interpolate", a, b, "-K", 4, "--out", tmp_path / "y", "--isometric")
     assert code == 2 and "isometric=True needs ends with equal edge lengths" in err
 
