@@ -257,6 +257,9 @@ def interpolate(
     A, B : (n_vertices, 3) float arrays
         End shapes in correspondence.
     F : (n_faces, 3) int array
+        The faces of *both* ends: A and B share one connectivity by construction, so only their vertex counts
+        can be checked here. Meshes read from two files are checked against each other (faces and counts) by
+        :func:`nric.io.load_meshes`, which is what ``nric interpolate`` uses.
     n_steps : int
         Number of segments ``K >= 1``; the result holds ``K + 1`` shapes.
     method : {"geodesic", "linear", "nodal"}
