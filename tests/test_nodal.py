@@ -7,10 +7,11 @@ import pytest
 import torch
 
 from conftest import SHARED_PAIRS, TOL, load_shared, procedural_meshes
+from reference_energy import shell_energy_from_positions
 from nric import shapes
 from nric.coords import nric_jacobian, to_nric
 from nric.coords_hessian import hessian_pattern, nric_hessian_contraction
-from nric.energies import HESSIAN_BLOCKS, QuadraticEnergy, shell_energy
+from nric.energies import HESSIAN_BLOCKS, QuadraticEnergy
 from nric.energies.nodal import (
     NodalEnergy,
     NodalShellEnergy,
@@ -23,6 +24,9 @@ from nric.errors import InadmissibleNRICError
 from nric.topology import Topology
 
 MESHES = procedural_meshes()
+# Two implementations of the same sum over faces and hinges, each accurate to a few ulps per term: measured
+# agreement on the shared pairs is at most 5e-16 relative (the margin is for other BLAS and rounding).
+ENERGY_AGREEMENT = 1e-12
 
 
 def _rel(a, b):
@@ -68,15 +72,15 @@ def test_shared_pairs_equal_nric_energy_and_chain_rule_gradients(folder, file_a,
     topo = Topology.from_faces(F, len(V_a))
     # Faces may start at another corner in the second file (double_square); the NRIC layout is the same.
     assert np.array_equal(Topology.from_faces(F_b, len(V_b)).edges, topo.edges)
-    z_a, z_b = to_nric(V_a, topo), to_nric(V_b, topo)
-    for x, y, z_x, z_y in ((V_a, V_b, z_a, z_b), (V_b, V_a, z_b, z_a)):
-        nodal = nodal_shell_energy(x, y, topo)
-        nric_value = shell_energy(z_x, z_y, topo)
+    for x, y in ((V_a, V_b), (V_b, V_a)):
+        nodal = nodal_shell_energy(x, y, topo, bending_weight=1e-3)
+        # Gram matrices and normals in numpy, not the library's NRIC path that the nodal energy wraps.
+        independent = shell_energy_from_positions(x, y, F, 1e-3)
         assert isinstance(nodal, float)
-        assert abs(nodal - nric_value) <= 1e-12 * abs(nric_value)
-        energy = NodalShellEnergy(topo)
+        assert abs(nodal - independent) <= ENERGY_AGREEMENT * abs(independent)
+        energy = NodalShellEnergy(topo, bending_weight=1e-3)
         d = energy.derivatives(torch.tensor(x), torch.tensor(y))
-        g_ref, g_def = energy.energy.gradient(torch.tensor(z_x), torch.tensor(z_y))
+        g_ref, g_def = energy.energy.gradient(torch.tensor(to_nric(x, topo)), torch.tensor(to_nric(y, topo)))
         chain_ref = nric_jacobian(x, topo).T @ g_ref.numpy()
         chain_def = nric_jacobian(y, topo).T @ g_def.numpy()
         assert d.grad_ref.shape == d.grad_def.shape == (topo.n_vertices, 3)

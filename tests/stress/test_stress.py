@@ -1,10 +1,11 @@
 """Stress suite: ``nric interpolate`` on generated hard families, run as a user runs it (the CLI, files out).
 
-Each case either converges to tolerance — checked on the *written* frames: the path energy re-evaluated from
-them by an independent implementation (:func:`cases.path_energy_from_positions`) equals the report's, and
-max |G| of the inner frames is at rounding level — or ends with exit code 1, ``success: false``, a message
-and a warning line, within its time cap. No case may end in NaN, Inf, a traceback or a hang. The outcome
-table is printed at the end of the run (``tests/conftest.py``).
+Each case states its outcome and is held to it. A converging case must converge to tolerance, checked on the
+*written* frames: the path energy re-evaluated from them by an independent implementation
+(:func:`cases.path_energy_from_positions`) equals the report's, and max |G| of the inner frames is at rounding
+level. A failing case (a regime without a minimiser, a known cap) must end with exit code 1, ``success: false``,
+a warning line and a message giving one of its named reasons, within its time cap. No case may end in NaN, Inf,
+a traceback or a hang. The outcome table is printed at the end of the run (``tests/conftest.py``).
 
 The fast part runs in the default test command; everything: ``python -m pytest tests/stress -m stress``.
 """
@@ -84,6 +85,10 @@ def run_case(case: cases.Case, tmp_path: Path, capsys):
     STRESS_ROWS.append(row)
     if case.expect == "converge":
         assert report["success"], report["message"]
+    else:
+        assert not report["success"], f"{case.name}: expected to fail ({' or '.join(case.fail_reasons)}), converged"
+        assert any(reason in report["message"] for reason in case.fail_reasons), \
+            f"{case.name}: expected a failure saying {' or '.join(case.fail_reasons)!r}, got {report['message']!r}"
     return report, frames
 
 
@@ -118,8 +123,9 @@ SLOW = [
 ] + [
     # A known hard case, documented rather than hidden: a checkerboard-triangulated sheet is a mechanism
     # (valence-4 hinges), so with bending ratio <= 1e-5 the minimiser sits in a flat, slightly nonconvex valley
-    # of isometric flexes; the solver must end cleanly within its cap, converged or not.
-    pytest.param(lambda r=r: cases.ratio_case(r, expect="fail-cleanly", diagonal="alternate"),
+    # of isometric flexes, where it stops at its iteration cap (measured: 100 iterations, max |G| 2e-10, the
+    # optimality still above the tolerance) or, were the valley flatter on another machine, with no progress.
+    pytest.param(lambda r=r: cases.ratio_case(r, ("no convergence within", "no progress"), diagonal="alternate"),
                  id=f"ratio-{r:g}-hinges") for r in (1e-9, 1e-5)
 ]
 
@@ -137,11 +143,9 @@ def test_stress_slow(make, tmp_path, capsys):
 
 def test_bending_dominated_beyond_the_range_fails_cleanly(tmp_path, capsys):
     # Bending ratio 300: the optimiser may collapse triangles of the inner shapes; it must say so, not hang.
-    case = cases.ratio_case(300.0, expect="fail-cleanly")
+    case = cases.ratio_case(300.0, ("degenerates", "no progress"))
     case.cap_s = 60.0
-    report, _ = run_case(case, tmp_path, capsys)
-    if not report["success"]:
-        assert "degenerates" in report["message"] or "no progress" in report["message"]
+    run_case(case, tmp_path, capsys)
 
 
 def test_rigid_motion_of_one_end_moves_nothing_else(tmp_path, capsys):
