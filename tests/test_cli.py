@@ -8,7 +8,6 @@ import os
 import subprocess
 import sys
 import textwrap
-import time
 import types
 
 import numpy as np
@@ -60,9 +59,9 @@ def _restore_torch_threads():
 
 # =========================================================================== help, version, registry
 _HELP_PROBE = textwrap.dedent("""
-    import importlib.util, sys, time
+    import importlib.util, sys
+    before = set(sys.modules)
     sys.path.insert(0, {repo!r})
-    t0 = time.perf_counter()
     try:
         import nric_cli
     except ImportError:
@@ -72,22 +71,24 @@ _HELP_PROBE = textwrap.dedent("""
         spec.loader.exec_module(module)
     from nric_cli.main import main
     code = main({argv!r})
-    heavy = sorted(m for m in ("numpy", "torch", "scipy", "trimesh", "polyscope", "nric") if m in sys.modules)
-    print("RESULT", code, ",".join(heavy) or "-", time.perf_counter() - t0)
+    loaded = {{name.split(".")[0] for name in set(sys.modules) - before}}
+    outside = sorted(n for n in loaded if n not in sys.stdlib_module_names and n != "nric_cli" and not n.startswith("_"))
+    print("RESULT", code, ",".join(outside) or "-")
 """)
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["info", "--help"], ["decode", "--help"], ["--version"]])
-def test_help_is_instant_and_imports_nothing_heavy(argv):
+# Help and version must stay instant however large the library grows: that holds as long as they load the
+# standard library and the CLI's own modules only (numpy alone takes ~0.1 s, torch ~1 s), which is checked
+# here instead of a wall time that would depend on the machine.
+@pytest.mark.parametrize("argv", [["--help"], ["info", "--help"], ["decode", "--help"], ["interpolate", "--help"],
+                                  ["view", "--help"], ["--version"]])
+def test_help_and_version_load_only_the_standard_library(argv):
     script = _HELP_PROBE.format(repo=str(REPO), init=str(REPO / "cli" / "__init__.py"), cli=str(REPO / "cli"),
                                 argv=argv)
-    t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
-    wall = time.perf_counter() - t0
     result = proc.stdout.strip().splitlines()[-1].split()
     assert result[0] == "RESULT" and result[1] == "0", proc.stdout + proc.stderr
-    assert result[2] == "-", f"--help imported {result[2]}"
-    print(f"{' '.join(argv)}: {float(result[3]) * 1e3:.0f} ms in-process, {wall * 1e3:.0f} ms with interpreter start")
+    assert result[2] == "-", f"{' '.join(argv)} imported {result[2]}"
 
 
 def test_version(capsys):
