@@ -20,7 +20,13 @@ name                on        value at frame ``k``
 ==================  ========  ==================================================================================
 
 Step quantities are 0 on frame 0, which has no previous frame. Energies use the shell energy of the
-interpolation (``bending_weight``, ``mu``, ``lam``; the viewer reads them from the folder's ``report.json``).
+interpolation (``bending_weight``, ``mu``, ``lam``; the viewer reads them from the folder's ``report.json``);
+without a bending weight, the one ``nric interpolate`` would use between the first and the last frame
+(:func:`nric.regime.resolve_bending_weight`: the paper's 1e-3 scaled with the squared mesh size).
+
+Colour range (:func:`common_range`): the 1st to 99th percentile of the values of every frame of every sequence
+(frame 0 of a step quantity, which is 0 by definition, left out), so a few extreme elements do not squeeze the
+rest into one colour; values beyond it are shown in the end colours (saturated).
 Nothing here imports polyscope, and numpy only inside the functions (``nric --help`` stays instant).
 """
 
@@ -28,7 +34,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["QUANTITIES", "SequenceQuantity", "common_range", "sequence_quantity"]
+__all__ = ["ENERGIES", "PERCENTILES", "QUANTITIES", "SequenceQuantity", "common_range", "saturated_fraction",
+           "sequence_quantity"]
 
 #: name -> (where the values live, colour-bar title)
 QUANTITIES = {
@@ -41,6 +48,10 @@ QUANTITIES = {
     "blend-violation": ("vertices", "max |G| of the NRIC blend"),
 }
 SYMMETRIC = ("dihedrals", "length-strain", "dihedral-change")
+STEPS = ("membrane", "bending", "length-strain", "dihedral-change")
+ENERGIES = ("membrane", "bending")
+#: the colour range runs from the first to the second percentile of all values shown
+PERCENTILES = (1.0, 99.0)
 
 
 @dataclass
@@ -58,6 +69,8 @@ class SequenceQuantity:
         Colour-bar title.
     symmetric : bool
         Signed data, shown on a diverging colour map centred at 0.
+    bending_weight : float or None
+        The bending weight the energy quantities were computed with (None for the others).
     """
 
     name: str
@@ -65,9 +78,10 @@ class SequenceQuantity:
     values: object
     title: str
     symmetric: bool
+    bending_weight: float | None = None
 
 
-def sequence_quantity(name: str, frames, topo, *, bending_weight: float = 1e-3, mu: float = 1.0,
+def sequence_quantity(name: str, frames, topo, *, bending_weight: float | None = None, mu: float = 1.0,
                       lam: float = 1.0) -> SequenceQuantity:
     """Quantity ``name`` on every frame of a sequence.
 
@@ -78,8 +92,11 @@ def sequence_quantity(name: str, frames, topo, *, bending_weight: float = 1e-3, 
     frames : (n_frames, n_vertices, 3) float array
     topo : Topology
         Of the sequence's faces.
-    bending_weight, mu, lam : float
-        Shell energy parameters for ``membrane`` and ``bending``.
+    bending_weight : float, optional
+        Bending weight for ``membrane`` and ``bending``; default: the one ``nric interpolate`` resolves for the
+        first and last frame (:func:`nric.regime.resolve_bending_weight`).
+    mu, lam : float
+        Membrane parameters for ``membrane`` and ``bending``.
 
     Returns
     -------
@@ -105,12 +122,16 @@ def sequence_quantity(name: str, frames, topo, *, bending_weight: float = 1e-3, 
         values = _steps(z[:, :n], lambda prev, cur: cur / prev - 1.0)
     elif name == "dihedral-change":
         values = _steps(z[:, n:], lambda prev, cur: cur - prev)
-    elif name in ("membrane", "bending"):
+    elif name in ENERGIES:
+        if bending_weight is None:
+            from nric.regime import resolve_bending_weight
+
+            bending_weight, _ = resolve_bending_weight(frames[0], frames[-1], topo.edges)
         values = _step_energies(name, z, topo, bending_weight, mu, lam)
     else:
         values = _blend_violation(z, topo)
     return SequenceQuantity(name, defined_on, np.ascontiguousarray(values, dtype=np.float64), title,
-                            name in SYMMETRIC)
+                            name in SYMMETRIC, float(bending_weight) if name in ENERGIES else None)
 
 
 def _steps(values, step):
@@ -158,26 +179,49 @@ def _blend_violation(z, topo):
     return out
 
 
-def common_range(quantities) -> tuple:
-    """``(vmin, vmax)`` holding every value of every quantity given (all of one name).
+def _shown_values(quantities):
+    """Every finite value the colours must cover: all frames of all sequences, less frame 0 of step quantities."""
+    import numpy as np
 
-    Signed quantities get a range symmetric about 0; energies and violations start at 0. A range that
-    would be empty (all values equal) is widened so colour maps stay defined.
+    parts = []
+    for q in quantities:
+        values = q.values[1:] if q.name in STEPS and len(q.values) > 1 else q.values
+        parts.append(np.asarray(values, dtype=np.float64).ravel())
+    values = np.concatenate(parts)
+    return values[np.isfinite(values)]
+
+
+def common_range(quantities, percentiles=PERCENTILES) -> tuple:
+    """``(vmin, vmax)``: one colour range for every frame of every quantity given (all of one name).
+
+    The range runs from the ``percentiles[0]``-th to the ``percentiles[1]``-th percentile of the values (see
+    :func:`_shown_values`), so a few extreme elements do not set it; ``(0, 100)`` holds every value. Signed
+    quantities get a range symmetric about 0 (the upper percentile of ``|value|``); energies and violations
+    start at 0. A range that would be empty (all values equal) is widened so colour maps stay defined.
     """
     import numpy as np
 
     quantities = list(quantities)
-    values = np.concatenate([q.values.ravel() for q in quantities])
-    finite = values[np.isfinite(values)]
+    finite = _shown_values(quantities)
     if finite.size == 0:
         return (0.0, 1.0)
+    lo_q, hi_q = percentiles
     if quantities[0].symmetric:
-        bound = float(np.abs(finite).max())
+        bound = float(np.percentile(np.abs(finite), hi_q))
         bound = bound if bound > 0 else 1.0
         return (-bound, bound)
-    lo, hi = float(finite.min()), float(finite.max())
-    if quantities[0].name in ("membrane", "bending", "blend-violation"):
+    lo, hi = (float(v) for v in np.percentile(finite, [lo_q, hi_q]))
+    if quantities[0].name in (*ENERGIES, "blend-violation"):
         lo = min(lo, 0.0)
     if hi <= lo:
         hi = lo + max(abs(lo), 1.0) * 1e-6
     return (lo, hi)
+
+
+def saturated_fraction(quantities, vminmax) -> float:
+    """The fraction of the values of :func:`common_range` that lie outside ``vminmax`` (shown saturated)."""
+    finite = _shown_values(list(quantities))
+    if finite.size == 0:
+        return 0.0
+    lo, hi = vminmax
+    return float(((finite < lo) | (finite > hi)).mean())

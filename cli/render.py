@@ -36,6 +36,7 @@ __all__ = [
     "encode_png",
     "fit_camera",
     "has_display",
+    "stack",
     "start_polyscope",
     "tile",
     "write_png",
@@ -272,6 +273,23 @@ def tile(rows, *, side=None, gap: int = 4, background=BACKGROUND, separator=(225
     if side is not None:
         y = (height_all - side.shape[0]) // 2
         out[y:y + side.shape[0], width + gap:width + gap + side.shape[1]] = side[..., :3]
+    return out
+
+
+def stack(images, *, gap: int = 4, background=BACKGROUND):
+    """``images`` ((h_i, w_i, 3) uint8) one under the other, left-aligned, on ``background``; None for none."""
+    import numpy as np
+
+    images = [image[..., :3] for image in images if image is not None]
+    if not images:
+        return None
+    height = sum(image.shape[0] for image in images) + gap * (len(images) - 1)
+    out = np.empty((height, max(image.shape[1] for image in images), 3), np.uint8)
+    out[...] = np.asarray(background, np.uint8)
+    y = 0
+    for image in images:
+        out[y:y + image.shape[0], :image.shape[1]] = image
+        y += image.shape[0] + gap
     return out
 
 

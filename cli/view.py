@@ -1,12 +1,13 @@
 """``nric-view`` (and ``nric view``): look at meshes and interpolations in polyscope, or render pictures of them.
 
 ``nric-view A.ply B.ply``                   the meshes side by side, dihedral angles painted on the edges;
-``nric-view --frames out/plate``            ``frame_000.ply, frame_001.ply, ...`` as one animated mesh with a
-                                            frame slider and a play button;
+``nric-view --frames out/plate``            ``frame_000.ply, frame_001.ply, ...`` (or ``.obj``, ``.off``) as one
+                                            animated mesh with a frame slider and a play button;
 ``--compare out/plate_linear``              a second sequence beside the first on the same time slider;
 ``--quantity Q``                            what is painted (see :mod:`nric_cli.quantities`: NRIC values,
                                             step energies, step changes, the NRIC blend's violation), with one
-                                            colour range for all frames and both sequences;
+                                            colour range for all frames and both sequences (the 1st to 99th
+                                            percentile, saturated beyond; ``--range LO HI`` by hand);
 ``--screenshot FILE.png``                   render ``--frame K`` to a picture and exit;
 ``--filmstrip FILE.png [--frames-shown N]`` a row of N frames (a second row for ``--compare``) and exit.
 
@@ -18,6 +19,7 @@ scene itself is :class:`nric_cli.viewer.Viewer`. Outputs are written atomically 
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import math
 import re
@@ -32,27 +34,36 @@ __all__ = ["QUANTITY_CHOICES", "Viewer", "edge_permutation", "frame_paths", "imp
 log = logging.getLogger("nric.cli")
 
 DEFAULT_FRAMES_SHOWN = 5
-_FRAME_NAME = re.compile(r"frame_(\d+)\.ply$")
+# The formats nric interpolate writes (--format ply|obj) and OFF; not STL, whose reader merges corners by
+# position (correspondence is not guaranteed), and nothing else that may lie beside the frames (pictures).
+FRAME_SUFFIXES = ("ply", "obj", "off")
+_FRAME_NAME = re.compile(r"frame_(\d+)\.(ply|obj|off)")
 _SIZE = re.compile(r"(\d+)x(\d+)")
 
 
 def frame_paths(folder) -> list:
-    """``folder/frame_*.ply`` sorted by frame number.
+    """``folder/frame_NNN.ply`` (or ``.obj``, ``.off``) sorted by frame number.
 
     Raises
     ------
     FileNotFoundError
         No such folder, or no frame files in it.
+    UserError
+        Two files of one frame number (``frame_003.ply`` and ``frame_003.obj``).
     """
     import errno
 
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(errno.ENOENT, "frames folder not found", str(folder))
-    numbered = [(int(m.group(1)), p) for p in folder.iterdir() if (m := _FRAME_NAME.fullmatch(p.name))]
+    numbered = sorted((int(m.group(1)), p) for p in folder.iterdir() if (m := _FRAME_NAME.fullmatch(p.name)))
     if not numbered:
-        raise FileNotFoundError(errno.ENOENT, "no frame_NNN.ply files in this folder", str(folder))
-    return [p for _, p in sorted(numbered)]
+        raise FileNotFoundError(errno.ENOENT, "no frame_NNN.ply (.obj, .off) files in this folder", str(folder))
+    for (k, p), (k_next, q) in itertools.pairwise(numbered):
+        if k == k_next:
+            raise UserError(f"--frames {folder}: frame {k} is there twice ({p.name} and {q.name}); "
+                            f"keep one format per folder")
+    return [p for _, p in numbered]
 
 
 # --------------------------------------------------------------------------- command line
@@ -66,7 +77,7 @@ def _size(text: str):
 def _add_arguments(parser) -> None:
     parser.add_argument("meshes", metavar="MESH", type=Path, nargs="*", help="mesh files to show")
     parser.add_argument("--frames", metavar="DIR", type=Path,
-                        help="show DIR/frame_000.ply, frame_001.ply, ... as one animated mesh")
+                        help="show DIR/frame_000.ply, frame_001.ply, ... (or .obj, .off) as one animated mesh")
     parser.add_argument("--animate", action="store_true",
                         help="show the MESH files as the frames of one animation (same connectivity)")
     parser.add_argument("--compare", metavar="DIR2", type=Path,
@@ -74,6 +85,9 @@ def _add_arguments(parser) -> None:
     parser.add_argument("--quantity", "--edges", dest="quantity", choices=QUANTITY_CHOICES, default="dihedrals",
                         metavar="Q", help="painted on the surface, one colour range for all frames: "
                         + ", ".join(QUANTITY_CHOICES) + " (default: %(default)s)")
+    parser.add_argument("--range", dest="value_range", metavar=("LO", "HI"), type=float, nargs=2,
+                        help="colour range of --quantity, values beyond it saturated (default: the 1st to 99th "
+                             "percentile of all frames)")
     parser.add_argument("--frame", metavar="K", type=int, default=0,
                         help="frame shown first, or by --screenshot (default 0)")
     parser.add_argument("--overlay", action="store_true", help="draw meshes in place instead of side by side")
@@ -90,7 +104,9 @@ def _add_arguments(parser) -> None:
                              f"--filmstrip the size of one frame, default {TILE_SIZE[0]}x{TILE_SIZE[1]})")
     parser.add_argument("--ground", action="store_true", help="show the ground plane (off by default)")
     parser.add_argument("--bending-weight", type=float, default=None,
-                        help="shell energy for the energy quantities (default: from DIR/report.json, else 1e-3)")
+                        help="bending weight of the energy quantities (default: from DIR/report.json, else "
+                             "nric interpolate's default for the first and last frame: 1e-3 scaled with the "
+                             "squared mesh size)")
     parser.add_argument("--mu", type=float, default=None, help="membrane mu (default: from the report, else 1)")
     parser.add_argument("--lambda", dest="lam", type=float, default=None,
                         help="membrane lambda (default: from the report, else 1)")
@@ -110,7 +126,8 @@ Show meshes or interpolation frames in polyscope, or render pictures of them wit
 
 --quantity paints NRIC values (dihedrals, lengths), step energies (membrane density per face, bending per
 edge), step changes (length-strain, dihedral-change) or the NRIC blend's integrability violation per vertex
-(blend-violation), with one colour range for every frame and both runs."""
+(blend-violation), with one colour range for every frame and both runs: the 1st to 99th percentile of
+their values, saturated beyond (--range LO HI sets it)."""
 
 
 def add_parsers(subparsers) -> None:
@@ -138,13 +155,25 @@ def _check_arguments(args) -> None:
             raise UserError(f"{flag}: expected a finite non-negative number, got {value}")
     if args.mu is not None and args.mu == 0:
         raise UserError("--mu: expected a positive number, got 0")
+    if args.value_range is not None:
+        lo, hi = args.value_range
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise UserError(f"--range: expected two finite numbers LO < HI, got {lo:g} {hi:g}")
+        if args.quantity == "none":
+            raise UserError("--range needs a --quantity to colour (got --quantity none)")
 
 
-def _energy(args, folders) -> dict:
-    """Shell energy settings: the flags, else the first report found in ``folders``, else the defaults."""
+def _energy(args, folders, frames=None) -> tuple:
+    """``(settings, source)``: the shell energy of the energy quantities and where its bending weight came from.
+
+    The flags, else the first report found in ``folders``, else the defaults: mu = lambda = 1 and the bending
+    weight ``nric interpolate`` would resolve for the first and last of ``frames`` (``(n_frames, n_vertices,
+    3)`` of the shown sequence, with ``edges``: see :func:`nric.regime.resolve_bending_weight`). ``source`` is
+    ``'--bending-weight'``, the report's path or ``'default'``.
+    """
     from .reports import energy_settings, read_report
 
-    found = {}
+    found, report_path = {}, None
     for folder in folders:
         path = Path(folder) / "report.json"
         if path.is_file():
@@ -155,10 +184,41 @@ def _energy(args, folders) -> dict:
                 continue
             if found:
                 log.debug("energy settings from %s: %s", path, found)
+                report_path = path
                 break
     given = {"bending_weight": args.bending_weight, "mu": args.mu, "lam": args.lam}
-    return {**{"bending_weight": 1e-3, "mu": 1.0, "lam": 1.0}, **found,
-            **{k: v for k, v in given.items() if v is not None}}
+    settings = {"mu": 1.0, "lam": 1.0, **found, **{k: v for k, v in given.items() if v is not None}}
+    if args.bending_weight is not None:
+        source = "--bending-weight"
+    elif "bending_weight" in found:
+        source = str(report_path)
+    else:
+        source = "default"
+        if frames is not None:
+            from nric.regime import resolve_bending_weight
+
+            V, edges = frames
+            settings["bending_weight"], _ = resolve_bending_weight(V[0], V[-1], edges)
+    return settings, source
+
+
+def _energy_of(args, meshes) -> tuple:
+    """:func:`_energy` for the first shown sequence, with one log line saying which bending weight is used."""
+    import numpy as np
+
+    from nric.topology import Topology
+
+    _, V, F = meshes[0]
+    frames = np.asarray(V)
+    frames = frames if frames.ndim == 3 else frames[None]  # a still mesh: one frame, no steps
+    edges = Topology.from_faces(F, frames.shape[1]).edges
+    energy, source = _energy(args, [p for p in (args.frames, args.compare) if p is not None], (frames, edges))
+    if args.quantity in ("membrane", "bending"):
+        where = {"default": "nric interpolate's default for the first and last frame, nric.regime"}.get(source,
+                                                                                                       source)
+        log.info("%s energy with bending weight %.6g (%s), mu %g, lambda %g", args.quantity,
+                 energy["bending_weight"], where, energy["mu"], energy["lam"])
+    return energy, source
 
 
 def _sequence_name(folder: Path) -> str:
@@ -228,9 +288,11 @@ def handle_view(args) -> int:
     for name, V, _ in meshes:
         if V.ndim == 3:
             log.info("showing %d frames of %s", len(V), name)
-    energy = _energy(args, [p for p in (args.frames, args.compare) if p is not None])
+    energy, source = _energy_of(args, meshes)
     viewer = Viewer(meshes, quantity=args.quantity, side_by_side=not (args.overlay or args.filmstrip),
-                    backend=args.backend, window=picture is None, ground=args.ground, energy=energy)
+                    backend=args.backend, window=picture is None, ground=args.ground, energy=energy,
+                    energy_source=source if source == "default" or source.startswith("--") else "report.json",
+                    value_range=args.value_range)
     from .render import write_png
 
     if args.screenshot:

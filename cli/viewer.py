@@ -114,7 +114,15 @@ class Viewer:
     ground : bool
         Show polyscope's ground plane.
     energy : dict, optional
-        ``bending_weight``, ``mu``, ``lam`` of the shell energy for the energy quantities.
+        ``bending_weight``, ``mu``, ``lam`` of the shell energy for the energy quantities; without a
+        ``bending_weight`` each sequence gets the one :func:`nric.regime.resolve_bending_weight` gives its first
+        and last frame.
+    energy_source : str, optional
+        Where the bending weight came from (``'report.json'``, ``'--bending-weight'``, ``'default'``), shown in
+        the colour bar's title.
+    value_range : (float, float), optional
+        The colour range (``--range``); default: :func:`nric_cli.quantities.common_range`, the 1st to 99th
+        percentile of all frames of all sequences, saturated beyond.
 
     Notes
     -----
@@ -123,12 +131,13 @@ class Viewer:
     """
 
     def __init__(self, meshes, *, quantity: str = "dihedrals", side_by_side: bool = True, backend: str = "auto",
-                 window: bool = True, ground: bool = False, energy: dict | None = None):
+                 window: bool = True, ground: bool = False, energy: dict | None = None,
+                 energy_source: str | None = None, value_range=None):
         import numpy as np
 
         from nric.topology import Topology
 
-        from .quantities import common_range, sequence_quantity
+        from .quantities import PERCENTILES, common_range, saturated_fraction, sequence_quantity
         from .render import start_polyscope
 
         if quantity not in QUANTITY_CHOICES:
@@ -166,11 +175,31 @@ class Viewer:
                 values = sequence_quantity(quantity, frames, topo, **(energy or {}))
             self.items.append(ShownSequence(name, frames, topo, structure, values, shift))
         self.vminmax = None
+        self.legend = []  # lines under the colour bar: the bending weight used, how the range was chosen
         if quantity != "none":
-            self.vminmax = common_range(item.quantity for item in self.items)
-            if self.vminmax[1] - self.vminmax[0] <= 1e-6 * max(abs(self.vminmax[0]), 1.0):
+            quantities = [item.quantity for item in self.items]
+            full = common_range(quantities, (0.0, 100.0))
+            if full[1] - full[0] <= 1e-6 * max(abs(full[0]), 1.0):
                 log.warning("%s is zero on every frame shown (a single frame has no step): the colours say nothing",
                             quantity)
+            if value_range is not None:
+                self.vminmax = (float(value_range[0]), float(value_range[1]))
+                how = ["range set by --range"]
+            else:
+                self.vminmax = common_range(quantities)
+                lo_q, hi_q = (_ordinal(p) for p in PERCENTILES)
+                how = [f"range: {lo_q} to {hi_q} percentile", "of all frames"]
+            saturated = saturated_fraction(quantities, self.vminmax)
+            if saturated > 0:
+                how[-1] += ", saturated beyond"
+            log.info("colour range of %s: %.4g to %.4g (%s; %.1f%% of the values beyond it, shown in the end "
+                     "colours)", quantity, *self.vminmax, " ".join(how), 100 * saturated)
+            weights = sorted({q.bending_weight for q in quantities if q.bending_weight is not None})
+            if weights:
+                source = f" ({energy_source})" if energy_source else ""
+                self.legend.append(f"bending weight {', '.join(f'{w:.3g}' for w in weights)}{source}")
+            self.legend += how
+        self.n_frames = max(item.n_frames for item in self.items)
         self.n_frames = max(item.n_frames for item in self.items)
         self.frame = 0
         self.playing = False
@@ -215,6 +244,8 @@ class Viewer:
         _, self.playing = self.psim.Checkbox("play", self.playing)
         if self.playing:
             self.set_frame((self.frame + 1) % self.n_frames)
+        for line in self.legend:
+            self.psim.TextUnformatted(line)
 
     # ------------------------------------------------------------------ camera
     def positions(self):
@@ -268,7 +299,7 @@ class Viewer:
 
     def _colorbar(self, width: int, height: int):
         """The colour bar with its title and ticks, cropped from a render that shows nothing else."""
-        from .render import Camera, apply_camera, crop_to_content
+        from .render import Camera, apply_camera, crop_to_content, stack
 
         item = next((it for it in self.items if it.quantity is not None), None)
         if item is None:
@@ -279,12 +310,14 @@ class Viewer:
         self.ps.set_window_size(*COLORBAR_WINDOW)
         apply_camera(self.ps, Camera(camera.position, 2 * camera.position - camera.target, camera.up))
         try:
-            image = self._render(*COLORBAR_WINDOW)
+            image = crop_to_content(self._render(*COLORBAR_WINDOW))
+            self._paint(item, self.local_frame(item, self.frame))  # the legend alone, under the bar
+            legend = crop_to_content(self._render(*COLORBAR_WINDOW, "\n".join(self.legend))) if self.legend else None
         finally:
             self.ps.set_window_size(width, height)
             apply_camera(self.ps, camera)
             self._paint(item, self.local_frame(item, self.frame))
-        return crop_to_content(image)
+        return stack([part for part in (image, legend) if part is not None])
 
     def _picture_setup(self, width: int, height: int) -> None:
         self.ps.set_window_size(width, height)
@@ -329,6 +362,14 @@ class Viewer:
     def show(self, n_frames: int | None = None) -> None:
         """Open the window until it is closed (or for ``n_frames`` rendered frames)."""
         self.ps.show(n_frames)
+
+
+def _ordinal(p: float) -> str:
+    n = int(p) if float(p).is_integer() else p
+    if isinstance(n, int):
+        suffix = "th" if 10 <= n % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(n % 10, "th")
+        return f"{n}{suffix}"
+    return f"{n}th"
 
 
 def _unique(name: str, taken: set) -> str:

@@ -3,6 +3,7 @@ the edge permutation, compare mode, pictures and the command's errors. Real rend
 
 from __future__ import annotations
 
+import json
 import sys
 import types
 
@@ -21,7 +22,7 @@ ps = pytest.importorskip("polyscope", reason="the viewer tests need polyscope (p
 import_cli()
 from nric_cli import view  # noqa: E402
 from nric_cli.main import UserError  # noqa: E402
-from nric_cli.quantities import QUANTITIES, common_range, sequence_quantity  # noqa: E402
+from nric_cli.quantities import QUANTITIES, STEPS, common_range, sequence_quantity  # noqa: E402
 from nric_cli.render import start_polyscope  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -72,8 +73,9 @@ def _buffer_values(buffer):
     return np.array([buffer.get_value(i) for i in range(buffer.size())])
 
 
-def _painted(item, name):
-    return _buffer_values(item.structure.get_quantity_buffer(name, "values"))
+def _painted(viewer, item):
+    """The values polyscope holds for ``item``'s quantity (registered under the colour bar's title)."""
+    return _buffer_values(item.structure.get_quantity_buffer(item.quantity.name, "values"))
 
 
 def test_dihedrals_land_on_their_own_edges_inside_polyscope():
@@ -83,7 +85,7 @@ def test_dihedrals_land_on_their_own_edges_inside_polyscope():
     viewer.ps.frame_tick()
     structure = viewer.items[0].structure
     # polyscope keeps float32 values, stored in our slot order ...
-    assert np.array_equal(_painted(viewer.items[0], "dihedrals"), to_nric(V, topo)[topo.n_edges:].astype(np.float32))
+    assert np.array_equal(_painted(viewer, viewer.items[0]), to_nric(V, topo)[topo.n_edges:].astype(np.float32))
     # ... and polyscope's per-triangle edge table points each half-edge F[f, m] -> F[f, m+1] at our slot.
     table = _buffer_values(structure.get_buffer("triangleAllEdgeInds")).reshape(len(F), 3, 3)
     expected = np.asarray(topo.face_edges)[:, [2, 0, 1]]
@@ -105,7 +107,7 @@ def test_frames_slider_updates_positions_and_edge_values(tmp_path):
     for k in (2, 3, 0):
         viewer.set_frame(k)
         expected = to_nric(viewer.items[0].frames[k], topo)[: topo.n_edges].astype(np.float32)
-        assert np.array_equal(_painted(viewer.items[0], "lengths"), expected)
+        assert np.array_equal(_painted(viewer, viewer.items[0]), expected)
     viewer.show(3)  # the slider / play callback runs for three mock frames
     with pytest.raises(ValueError, match=r"frame: expected 0 <= frame < 4, got 4"):
         viewer.set_frame(4)
@@ -121,10 +123,19 @@ def test_every_quantity_is_painted_on_its_elements_with_one_range(name):
     n_elements = {"edges": topo.n_edges, "faces": topo.n_faces, "vertices": topo.n_vertices}
     assert item.quantity.values.shape == (len(frames), n_elements[item.quantity.defined_on])
     lo, hi = viewer.vminmax
-    assert lo <= item.quantity.values.min() and item.quantity.values.max() <= hi  # holds every frame
+    values = item.quantity.values[1:] if name in STEPS else item.quantity.values  # frame 0 has no step
+    # The 1st to 99th percentile of every frame's values: no wider than the values, and all but the top (and
+    # bottom) 1 % inside it (percentile positions are interpolated: up to one more value on each side).
+    if item.quantity.symmetric:
+        assert lo == -hi and 0 < hi <= np.abs(values).max()
+    else:  # energies and violations start at 0
+        assert min(values.min(), 0.0) <= lo < hi <= values.max()
+    outside = ((values < lo) | (values > hi)).mean()
+    assert outside <= (1 if item.quantity.symmetric else 2) * (0.01 + 1 / values.size), outside
+    assert "range: 1st to 99th percentile" in viewer.legend
     for k in range(len(frames)):
         viewer.set_frame(k)
-        assert np.array_equal(_painted(item, name), item.quantity.values[k].astype(np.float32))
+        assert np.array_equal(_painted(viewer, item), item.quantity.values[k].astype(np.float32))
     assert viewer.vminmax == (lo, hi)  # fixed, not recomputed per frame
 
 
@@ -158,10 +169,13 @@ def test_step_energies_on_the_surface_add_up_to_the_reports_step_energies():
     area = 0.5 * np.linalg.norm(np.cross(P[..., 1, :] - P[..., 0, :], P[..., 2, :] - P[..., 0, :]), axis=-1)
     assert np.all(density[0] == 0) and np.all(bending[0] == 0)
     report = result.report()
-    # The report's energies are of the solver's NRIC, the painted ones of the written frames: equal to the
-    # reconstruction's accuracy.
-    assert np.allclose((density[1:] * area).sum(1), report["step_energies_membrane"], rtol=1e-6, atol=0)
-    assert np.allclose(bending[1:].sum(1), report["step_energies_bending"], rtol=1e-6, atol=0)
+    # The report's energies are of the solver's NRIC, the painted ones of the frames reconstructed from it. The
+    # reconstruction is exact to rounding (max |G| ~ 1e-15 here), so lengths and angles agree to ~1e-14
+    # relative; step energies are sums of squared strains of ~1e-2, which turns that into up to ~2e-12
+    # relative (measured: 2e-16 here, ~1e-13 on other meshes). 1e-11 leaves a factor 5 on the estimate.
+    assert report["max_integrability_violation"] < 1e-14
+    assert np.allclose((density[1:] * area).sum(1), report["step_energies_membrane"], rtol=1e-11, atol=0)
+    assert np.allclose(bending[1:].sum(1), report["step_energies_bending"], rtol=1e-11, atol=0)
     assert np.all(bending[:, topo.boundary_edges] == 0) and z.shape[0] == 4
 
 
@@ -189,13 +203,185 @@ def test_common_range_is_symmetric_or_starts_at_zero():
     frames, F = _rolling()
     topo = Topology.from_faces(F)
     q = sequence_quantity("dihedrals", frames, topo)
-    lo, hi = common_range([q])
+    lo, hi = common_range([q], (0.0, 100.0))  # percentiles 0 and 100: every value
     assert lo == -hi and hi == pytest.approx(np.abs(q.values).max())
     e = sequence_quantity("bending", frames, topo)
     assert common_range([e])[0] == 0.0
     still = sequence_quantity("bending", frames[:1], topo)  # one frame: zero everywhere
     lo, hi = common_range([still])
     assert lo == 0.0 and hi > lo
+
+
+# --------------------------------------------------------------------------- bending weight
+def _capture_viewer(monkeypatch):
+    """Make ``view.main`` record the Viewer it builds: returns the list it is appended to."""
+    built = []
+
+    class Recording(view.Viewer):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            built.append(self)
+
+    monkeypatch.setattr(view, "Viewer", Recording)
+    return built
+
+
+def test_bending_is_painted_with_the_weight_of_the_runs_report(tmp_path, monkeypatch, capsys):
+    from nric.energies import ShellEnergy
+    from nric_cli import main as cli
+
+    V, F = shapes.grid(4, 3)
+    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
+    save_mesh(a, shapes.roll(V, 0.05), F)
+    save_mesh(b, shapes.twist(shapes.roll(V, 0.3), 0.5, axis=0), F)
+    run = tmp_path / "run"
+    weight = 0.05  # 50 x the default for this unit-size sheet
+    assert cli.main(["-q", "interpolate", str(a), str(b), "--steps", "3", "--bending-weight", str(weight),
+                     "--out", str(run), "--no-progress"]) == 0
+    report = json.loads((run / "report.json").read_text())
+    assert report["settings"]["bending_weight"] == weight
+    capsys.readouterr()
+    built = _capture_viewer(monkeypatch)
+    assert view.main(["--frames", str(run), "--quantity", "bending", "--screenshot", str(tmp_path / "b.png"),
+                      *MOCK]) == 0
+    err = capsys.readouterr().err
+    assert f"bending energy with bending weight {weight:g} ({run / 'report.json'})" in err  # said at -v 0
+    viewer = built[0]
+    item = viewer.items[0]
+    assert f"bending weight {weight:g} (report.json)" in viewer.legend
+    # The painted values are the bending energies of each step with the report's weight: the energy's own
+    # terms, edge by edge summed to the step's bending energy, and the report's step energies.
+    topo = Topology.from_faces(F)
+    z = to_nric(item.frames, topo)
+    energy = ShellEnergy(topo, bending_weight=weight)
+    terms = [float(energy.terms(z[k - 1], z[k])["bending"]) for k in range(1, len(z))]
+    assert np.allclose(item.quantity.values[1:].sum(1), terms, rtol=1e-12, atol=0)
+    assert np.allclose(item.quantity.values[1:].sum(1), report["step_energies_bending"], rtol=1e-11, atol=0)
+    viewer.set_frame(2)
+    assert np.array_equal(_painted(viewer, item), item.quantity.values[2].astype(np.float32))
+
+
+def test_without_a_report_bending_gets_interpolates_default_for_the_meshs_size(tmp_path, monkeypatch, capsys):
+    from nric.regime import resolve_bending_weight
+
+    frames, F = _rolling(n_frames=4, amount=0.4)
+    frames = frames * 1000.0  # the sheet in millimetres: diagonal ~1300 instead of ~1.3
+    folder = _save_frames(tmp_path / "mm", frames, F)
+    topo = Topology.from_faces(F)
+    expected, how = resolve_bending_weight(frames[0], frames[-1], topo.edges)
+    assert how == "default" and expected > 1.0  # the paper's 1e-3 scaled with the squared size (to ~23)
+    built = _capture_viewer(monkeypatch)
+    assert view.main(["--frames", str(folder), "--quantity", "bending", "--screenshot", str(tmp_path / "b.png"),
+                      *MOCK]) == 0
+    err = capsys.readouterr().err
+    assert f"bending energy with bending weight {expected:.6g} (nric interpolate's default" in err
+    viewer = built[0]
+    item = viewer.items[0]
+    assert item.quantity.bending_weight == expected
+    assert f"bending weight {expected:.3g} (default)" in viewer.legend
+    reference = sequence_quantity("bending", frames, topo, bending_weight=expected).values
+    assert np.array_equal(item.quantity.values, reference)
+    # bending energy is linear in the weight: a fixed 1e-3 would paint values expected / 1e-3 times smaller
+    fixed = sequence_quantity("bending", frames, topo, bending_weight=1e-3).values
+    assert np.allclose(item.quantity.values[1:], fixed[1:] * (expected / 1e-3), rtol=1e-12, atol=0)
+    assert item.quantity.values[1:].max() > 1e3 * fixed[1:].max()
+    # --bending-weight overrides, and says so
+    assert view.main(["--frames", str(folder), "--quantity", "bending", "--bending-weight", "2",
+                      "--screenshot", str(tmp_path / "b.png"), *MOCK]) == 0
+    assert "bending energy with bending weight 2 (--bending-weight)" in capsys.readouterr().err
+    assert built[1].items[0].quantity.bending_weight == 2.0
+
+
+# --------------------------------------------------------------------------- frame files
+def test_frames_written_as_obj_are_found_and_nothing_else_is(tmp_path, monkeypatch, capsys):
+    from nric_cli import main as cli
+
+    V, F = shapes.grid(4, 3)
+    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
+    save_mesh(a, shapes.roll(V, 0.05), F)
+    save_mesh(b, shapes.roll(V, 0.3), F)
+    run = tmp_path / "run"
+    assert cli.main(["-q", "interpolate", str(a), str(b), "--steps", "2", "--format", "obj", "--out", str(run),
+                     "--no-progress"]) == 0
+    assert sorted(p.name for p in run.glob("frame_*")) == ["frame_000.obj", "frame_001.obj", "frame_002.obj"]
+    # what may lie beside the frames: pictures, notes, other formats, names that only look like frames
+    for name in ("frame_001.png", "frame_003.stl", "frame_x.obj", "frame_003.obj.bak", "my_frame_003.obj",
+                 "frame_003", "frame_-1.obj"):
+        (run / name).write_text("not a frame")
+    assert [p.name for p in view.frame_paths(run)] == ["frame_000.obj", "frame_001.obj", "frame_002.obj"]
+    built = _capture_viewer(monkeypatch)
+    assert view.main(["--frames", str(run), "--frame", "2", "--screenshot", str(tmp_path / "x.png"), *MOCK]) == 0
+    assert built[0].n_frames == 3
+    assert np.array_equal(built[0].items[0].frames[[0, -1]], np.stack([shapes.roll(V, 0.05), shapes.roll(V, 0.3)]))
+    # numeric order across formats (frame 10 after frame 9), one file per frame number
+    mixed = _save_frames(tmp_path / "mixed", _rolling(n_frames=3)[0], F)
+    save_mesh(mixed / "frame_10.off", shapes.roll(V, 0.5), F)
+    save_mesh(mixed / "frame_9.obj", shapes.roll(V, 0.4), F)
+    assert [p.name for p in view.frame_paths(mixed)] == ["frame_000.ply", "frame_001.ply", "frame_002.ply",
+                                                         "frame_9.obj", "frame_10.off"]
+    save_mesh(mixed / "frame_001.obj", shapes.roll(V, 0.1), F)
+    capsys.readouterr()
+    _one_line_error(view.main(["--frames", str(mixed), *MOCK]), capsys.readouterr().err,
+                    "frame 1 is there twice (frame_001.obj and frame_001.ply)")
+
+
+# --------------------------------------------------------------------------- colour range
+def test_a_few_outlier_faces_do_not_set_the_colour_range(tmp_path, monkeypatch, capsys):
+    V, F = shapes.grid(20, 20)  # 800 faces
+    frames = np.stack([shapes.roll(V, a) for a in np.linspace(0.0, 0.5, 5)])
+    frames[3, 100] += [0.0, 0.0, 0.05]  # one vertex out of place in frame 3: its 6 faces stretch
+    folder = _save_frames(tmp_path / "spike", frames, F)
+    built = _capture_viewer(monkeypatch)
+    assert view.main(["--frames", str(folder), "--quantity", "membrane", "--screenshot", str(tmp_path / "m.png"),
+                      *MOCK]) == 0
+    err = capsys.readouterr().err
+    viewer = built[0]
+    values = viewer.items[0].quantity.values
+    topo = Topology.from_faces(F)
+    spiked = np.flatnonzero((np.asarray(topo.faces) == 100).any(1))
+    assert len(spiked) <= 8  # 16 of the 3200 step values: 0.5 %
+    rest = np.delete(values[1:], spiked, axis=1)  # every step, the faces around the vertex left out
+    outliers = values[3:5, spiked]  # the steps into and out of frame 3
+    assert outliers.min() > 20 * rest.max()  # a few faces hold values far above all others
+    lo, hi = viewer.vminmax
+    assert lo == 0.0 and rest.max() * 0.5 < hi < outliers.min()  # the range is the others', the spike saturates
+    assert np.mean(rest <= hi) > 0.98  # nearly every other face gets its own colour
+    assert viewer.legend[-2:] == ["range: 1st to 99th percentile", "of all frames, saturated beyond"]
+    assert "colour range of membrane: 0 to" in err and "of the values beyond it" in err
+    # the range over every value would have left the rest in the lowest twentieth of the colour map
+    assert common_range([viewer.items[0].quantity], (0.0, 100.0))[1] > 20 * rest.max()
+
+
+def test_range_flag_sets_the_colour_range(tmp_path, monkeypatch, capsys):
+    frames, F = _rolling(n_frames=4)
+    folder = _save_frames(tmp_path / "run", frames, F)
+    built = _capture_viewer(monkeypatch)
+    assert view.main(["--frames", str(folder), "--quantity", "dihedrals", "--range", "-0.05", "0.2",
+                      "--screenshot", str(tmp_path / "x.png"), *MOCK]) == 0
+    viewer = built[0]
+    assert viewer.vminmax == (-0.05, 0.2)
+    assert viewer.legend[-1].startswith("range set by --range")
+    assert "colour range of dihedrals: -0.05 to 0.2 (range set by --range" in capsys.readouterr().err
+    assert np.array_equal(_painted(viewer, viewer.items[0]), viewer.items[0].quantity.values[0].astype(np.float32))
+
+
+def test_bad_range_is_a_one_line_error_naming_the_flag(tmp_path, capsys):
+    frames, F = _rolling(n_frames=3)
+    folder = _save_frames(tmp_path / "run", frames, F)
+    shot = str(tmp_path / "x.png")
+    base = ["--frames", str(folder), "--screenshot", shot, *MOCK]
+    cases = [
+        (["--range", "1", "1"], ["--range: expected two finite numbers LO < HI, got 1 1"]),
+        (["--range", "2", "1"], ["--range: expected two finite numbers LO < HI, got 2 1"]),
+        (["--range", "0", "inf"], ["--range: expected two finite numbers LO < HI, got 0 inf"]),
+        (["--range", "nan", "1"], ["--range: expected two finite numbers LO < HI, got nan 1"]),
+        (["--range", "0", "x"], ["--range", "invalid float value: 'x'"]),
+        (["--range", "0"], ["--range", "expected 2 arguments"]),
+        (["--range", "0", "1", "--quantity", "none"], ["--range needs a --quantity to colour"]),
+    ]
+    for argv, fragments in cases:
+        _one_line_error(view.main([*base, *argv]), capsys.readouterr().err, *fragments)
+    assert not (tmp_path / "x.png").exists()
 
 
 # --------------------------------------------------------------------------- compare
@@ -207,11 +393,12 @@ def test_compare_shares_the_slider_by_time_and_the_colour_range(tmp_path):
     first, second = viewer.items
     assert (first.name, second.name) == ("a", "a [2]")  # polyscope names must be unique
     assert viewer.n_frames == 5 and [viewer.local_frame(second, k) for k in range(5)] == [0, 0, 1, 2, 2]
-    bound = max(np.abs(first.quantity.values).max(), np.abs(second.quantity.values).max())
-    assert viewer.vminmax == pytest.approx((-bound, bound))  # one range for both sequences
+    # one range for both sequences, from the values of both (the second, bent more, widens it)
+    assert viewer.vminmax == common_range([first.quantity, second.quantity])
+    assert viewer.vminmax[1] > common_range([first.quantity])[1] and viewer.vminmax[0] == -viewer.vminmax[1]
     viewer.set_frame(3)
-    assert np.array_equal(_painted(second, "dihedrals"), second.quantity.values[2].astype(np.float32))
-    assert np.array_equal(_painted(first, "dihedrals"), first.quantity.values[3].astype(np.float32))
+    assert np.array_equal(_painted(viewer, second), second.quantity.values[2].astype(np.float32))
+    assert np.array_equal(_painted(viewer, first), first.quantity.values[3].astype(np.float32))
     # side by side: the second sequence is shifted clear of the first over all of its frames
     assert (second.frames + second.offset)[..., 0].min() > (first.frames + first.offset)[..., 0].max()
 
@@ -255,9 +442,10 @@ def test_screenshot_of_a_frame_folder_reads_the_energy_from_the_report(tmp_path,
     (folder / "report.json").write_text('{"method": "geodesic", "settings": {"bending_weight": 0.25, "mu": 2,'
                                         ' "lambda": 0.5}}')
     args = view.build_parser().parse_args(["--frames", str(folder)])
-    assert view._energy(args, [folder]) == {"bending_weight": 0.25, "mu": 2.0, "lam": 0.5}
+    report = str(folder / "report.json")
+    assert view._energy(args, [folder]) == ({"bending_weight": 0.25, "mu": 2.0, "lam": 0.5}, report)
     args = view.build_parser().parse_args(["--frames", str(folder), "--mu", "3"])
-    assert view._energy(args, [folder]) == {"bending_weight": 0.25, "mu": 3.0, "lam": 0.5}
+    assert view._energy(args, [folder]) == ({"bending_weight": 0.25, "mu": 3.0, "lam": 0.5}, report)
     assert view._sequence_name(folder) == "run (geodesic)"
     out = tmp_path / "frame2.png"
     code = view.main(["--frames", str(folder), "--frame", "2", "--quantity", "membrane", "--screenshot", str(out),
@@ -280,7 +468,7 @@ def test_view_command_errors(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     cases = [
         (["--frames", str(tmp_path / "missing"), *MOCK], ["frames folder not found"]),
-        (["--frames", str(tmp_path / "empty"), *MOCK], ["no frame_NNN.ply files"]),
+        (["--frames", str(tmp_path / "empty"), *MOCK], ["no frame_NNN.ply (.obj, .off) files"]),
         ([*MOCK], ["give either MESH files or --frames DIR"]),
         ([mesh, "--frame", "5", "--screenshot", shot, *MOCK], ["--frame must lie in [0, 1), got 5"]),
         ([mesh, "--compare", str(folder), *MOCK], ["--compare DIR2 needs a sequence"]),
