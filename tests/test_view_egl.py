@@ -13,13 +13,14 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import REPO, import_cli
 
 from nric import shapes
 from nric.io import save_mesh
 
 pytest.importorskip("polyscope", reason="the viewer tests need polyscope (pip install nric[viz])")
 Image = pytest.importorskip("PIL.Image", reason="reading the pictures needs Pillow (installed with matplotlib)")
+import_cli()
 
 BACKGROUND = np.array([255, 255, 255])
 _PROBE = ("import polyscope as ps; ps.set_verbosity(0); ps.set_use_prefs_file(False); ps.init('openGL3_egl'); "
@@ -39,8 +40,12 @@ def egl(tmp_path_factory):
     proc = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=120,
                           env=_headless_env(), cwd=tmp_path_factory.mktemp("probe"))
     if proc.returncode != 0 or "EGL OK" not in proc.stdout:
-        reason = " ".join((proc.stderr or proc.stdout).split())[-300:]
-        pytest.skip(f"polyscope's EGL backend does not start here: {reason}")
+        # polyscope's own error line, not the traceback around it or the atexit noise after it
+        lines = (proc.stderr or proc.stdout).splitlines()
+        errors = [line for line in lines if "Error" in line or "ERROR" in line]
+        reason = " ".join((errors[0] if errors else " ".join(lines[-3:])).split())[-200:]
+        pytest.skip(f"polyscope's EGL backend does not start here ({reason}); Debian / Ubuntu: apt-get install "
+                    f"libegl1 libegl-mesa0 libgl1-mesa-dri (.ci/run installs them where it can)")
 
 
 def _nric(cwd, *argv):
@@ -120,3 +125,71 @@ def test_filmstrip_colours_change_between_frames_and_rows(egl, tmp_path):
     assert bright[1][1] > 0.02 and bright[1][2] < 0.005, bright  # ... and the second row shows the other run
     colour_bar = strip[:, 3 * width + 2 * gap:]
     assert _distinct_colours(colour_bar) > 50  # the colour bar with its ticks is drawn
+
+
+def _shape_fraction(image) -> float:
+    return float(np.any(image != BACKGROUND, axis=-1).mean())
+
+
+def test_screenshot_of_two_meshes_shows_both(egl, tmp_path):
+    meshes = [REPO / "data" / "plate" / "plate_rolledA.ply", REPO / "data" / "bar" / "bar_twisted.ply"]
+    proc = _nric(tmp_path, "view", *meshes, "--screenshot", "pair.png", "--size", "640x360")
+    assert proc.returncode == 0, proc.stderr
+    image = _rgb(tmp_path / "pair.png")[40:, :640]  # below the label, left of the colour bar
+    assert _distinct_colours(image) > 100
+    # side by side: each half of the picture holds a shape, neither a speck
+    halves = image[:, :320], image[:, 320:]
+    assert all(_shape_fraction(h) > 0.03 for h in halves), [_shape_fraction(h) for h in halves]
+    pixels = _shape_pixels(image)
+    red = (pixels[:, 0] - pixels[:, 2] > 60).mean()  # coolwarm's convex end: the bar's sharp edges
+    assert red > 0.02, red
+
+
+def _stretching_with_a_spike(folder):
+    """A sheet stretched more towards one side in every frame, one vertex far out of place in frame 3."""
+    V, F = shapes.grid(20, 20)
+    frames = []
+    for a in np.linspace(0.0, 0.3, 5):
+        W = V.copy()
+        W[:, 0] *= 1.0 + a * W[:, 0]  # strain grows along x: the membrane density varies over the sheet
+        frames.append(W)
+    frames[3][100] += [0.0, 0.0, 0.05]
+    folder.mkdir()
+    for k, W in enumerate(frames):
+        save_mesh(folder / f"frame_{k:03d}.ply", W, F)
+    return folder
+
+
+def test_a_few_outlier_faces_leave_the_rest_in_colour(egl, tmp_path):
+    folder = _stretching_with_a_spike(tmp_path / "spike")
+
+    def shot(name, *extra):
+        proc = _nric(tmp_path, "view", "--frames", folder, "--quantity", "membrane", "--frame", "2",
+                     "--screenshot", name, "--size", "480x360", *extra)
+        assert proc.returncode == 0, proc.stderr
+        return proc, _rgb(tmp_path / name)[40:, :480]
+
+    proc, robust = shot("robust.png")
+    assert "saturated beyond" in proc.stderr
+    # The range of every value (the spike's), as the viewer chose it before: given by hand with --range.
+    from nric.io import load_meshes
+    from nric.topology import Topology
+    from nric_cli.quantities import sequence_quantity
+
+    frames, F = load_meshes(sorted(folder.glob("frame_*.ply")))
+    values = sequence_quantity("membrane", frames, Topology.from_faces(F)).values
+    assert values.max() > 5 * values[2].max()  # the spike's faces, in the steps into and out of frame 3
+    _, squeezed = shot("squeezed.png", "--range", "0", repr(float(values.max())))
+
+    def green_spread(image):
+        """The 5th to 95th percentile spread of the green channel: viridis' green rises from 1 to 231 along
+        the map (the flat sheet's shading is nearly uniform), so this is how much of the map is used."""
+        green = _shape_pixels(image)[:, 1]
+        return float(np.percentile(green, 95) - np.percentile(green, 5))
+
+    assert _shape_fraction(robust) > 0.1 and _shape_fraction(squeezed) > 0.1
+    # Frame 2 does not hold the spike: with the robust range its gradient of strain spans most of the colour
+    # map (measured: 135 of 230 levels of green); the range set by the spike squeezes it into the map's dark
+    # end (measured: 41).
+    assert green_spread(robust) > 100 and green_spread(squeezed) < 0.5 * green_spread(robust), \
+        (green_spread(robust), green_spread(squeezed))
