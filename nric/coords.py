@@ -30,9 +30,7 @@ __all__ = ["to_nric", "nric_map", "nric_jacobian", "edge_lengths", "dihedral_ang
 # --------------------------------------------------------------------------- index cache
 def _indices(topo: Topology, device) -> dict:
     """Index tensors of the edges and hinges on ``device``, built once per topology and device."""
-    key = ("coords_idx", str(device))
-    cache = topo._cache
-    if key not in cache:
+    def build():
         ie = topo.interior_edges
         t = lambda a: torch.tensor(np.asarray(a), dtype=torch.long, device=device)  # noqa: E731
         hinge = np.stack([topo.edges[ie, 0], topo.edges[ie, 1], topo.edge_opposite[ie, 0], topo.edge_opposite[ie, 1]])
@@ -40,7 +38,7 @@ def _indices(topo: Topology, device) -> dict:
         # the trailing zero, so the dihedrals are assembled out of place (vmap- and autograd-friendly).
         slot = np.full(topo.n_edges, len(ie), np.int64)
         slot[ie] = np.arange(len(ie))
-        cache[key] = {
+        return {
             "edge_ends": t(topo.edges.T.reshape(-1)),  # [all i, all j]
             "interior": t(ie),
             "dihedral_slot": t(slot),
@@ -48,7 +46,8 @@ def _indices(topo: Topology, device) -> dict:
             # scatter targets of the backward: j, i for lengths, then i, j, k, l for dihedrals
             "scatter": t(np.concatenate([topo.edges[:, 1], topo.edges[:, 0], hinge.reshape(-1)])),
         }
-    return cache[key]
+
+    return topo.cached(("coords_idx", str(device)), build)
 
 
 def split_z(z, n_edges: int):

@@ -75,17 +75,17 @@ def _projector_over_length(d: torch.Tensor) -> torch.Tensor:
 
 def _indices(topo: Topology, device) -> dict:
     """Edge-end and hinge-corner index tensors on ``device``, built once per topology and device."""
-    key = ("coords_hessian_idx", str(device))
-    if key not in topo._cache:
+    def build():
         t = lambda a: torch.tensor(np.asarray(a), dtype=torch.long, device=device)  # noqa: E731
         hinges = hinge_stencils(topo)
-        topo._cache[key] = {
+        return {
             "ei": t(topo.edges[:, 0]),
             "ej": t(topo.edges[:, 1]),
             "interior": t(topo.interior_edges),
             **{name: t(hinges[:, s]) for s, name in enumerate(("hi", "hj", "hk", "hl"))},
         }
-    return topo._cache[key]
+
+    return topo.cached(("coords_hessian_idx", str(device)), build)
 
 
 def _check_positions(V, topo: Topology) -> None:
@@ -335,26 +335,24 @@ def hessian_pattern(topo: Topology) -> StencilPattern:
     """The pattern of any Hessian, in positions, of a function of ``z`` whose terms couple NRIC entries of one
     hinge or one face: every block of vertex pairs sharing a hinge or an edge (a face's vertex pairs are its
     edges). Built once per topology and cached on it."""
-    key = "coords_hessian_pattern"
-    if key not in topo._cache:
-        topo._cache[key] = StencilPattern.from_stencils(topo.n_vertices, [topo.edges, hinge_stencils(topo)])
-    return topo._cache[key]
+    return topo.cached("coords_hessian_pattern",
+                       lambda: StencilPattern.from_stencils(topo.n_vertices, [topo.edges, hinge_stencils(topo)]))
 
 
 def _scatter_indices(topo: Topology, device) -> dict:
-    key = ("coords_hessian_scatter", str(device))
-    if key not in topo._cache:
+    def build():
         pat = hessian_pattern(topo)
         edge_pos = pat.scatter_index(topo.edges).reshape(topo.n_edges, 2, 3, 2, 3)
         # The length Hessian is [[P, -P], [-P, P]] / l: scatter the 3 x 3 block P / l into four blocks.
         blocks = edge_pos.transpose(0, 1, 3, 2, 4).reshape(topo.n_edges, 4, 9)
         t = lambda a: torch.tensor(np.asarray(a), dtype=torch.long, device=device)  # noqa: E731
-        topo._cache[key] = {
+        return {
             "edge_same": t(blocks[:, [0, 3]].reshape(-1)),  # (i, i), (j, j)
             "edge_mixed": t(blocks[:, [1, 2]].reshape(-1)),  # (i, j), (j, i)
             "hinge": t(pat.scatter_index(hinge_stencils(topo)).reshape(-1)),
         }
-    return topo._cache[key]
+
+    return topo.cached(("coords_hessian_scatter", str(device)), build)
 
 
 # --------------------------------------------------------------------------- chunked hinge assembly

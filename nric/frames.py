@@ -62,10 +62,8 @@ N_LOCAL_INPUTS = 7
 # --------------------------------------------------------------------------- frames and corner angles
 def _index_tensor(topo: Topology, name: str, device) -> torch.Tensor:
     """``getattr(topo, name)`` as an int64 tensor on ``device``, built once per topology and device."""
-    key = ("frames_index", name, str(device))
-    if key not in topo._cache:
-        topo._cache[key] = torch.tensor(np.asarray(getattr(topo, name)), dtype=torch.long, device=device)
-    return topo._cache[key]
+    return topo.cached(("frames_index", name, str(device)),
+                       lambda: torch.tensor(np.asarray(getattr(topo, name)), dtype=torch.long, device=device))
 
 
 def face_frames(V: torch.Tensor, topo: Topology) -> torch.Tensor:
@@ -152,9 +150,10 @@ def _transition_tables(topo: Topology, edges, device) -> dict:
     """Index and case tables of the transition quaternions of ``edges``, built once per selection and device."""
     sel = topo.interior_edges if edges is None else np.asarray(edges, np.int64)
     key = ("frames_transition", None if edges is None else sel.tobytes(), str(device))
-    cache = topo._cache
-    if key in cache:
-        return cache[key]
+    return topo.cached(key, lambda: _build_transition_tables(topo, sel, device))
+
+
+def _build_transition_tables(topo: Topology, sel, device) -> dict:
     f, g = topo.edge_faces[sel, 0], topo.edge_faces[sel, 1]
     i_f, i_g = topo.edge_local[sel, 0], topo.edge_local[sel, 1]
     # gamma_f = const_f + sign_f * alpha_{f, corner_f}; corner 2 for i_f = 1, corner 1 for i_f = 2.
@@ -169,7 +168,7 @@ def _transition_tables(topo: Topology, edges, device) -> dict:
     E = topo.n_edges
     columns = np.concatenate([(E + sel)[:, None], topo.face_edges[f], topo.face_edges[g]], axis=1)
     t = lambda x, dt=torch.long: torch.tensor(np.array(x), dtype=dt, device=device)  # noqa: E731
-    tables = {
+    return {
         "edges": t(sel),
         "columns": t(columns),  # (n, 7) z-index of every local input
         "perm_f": t(perm_f),
@@ -179,8 +178,6 @@ def _transition_tables(topo: Topology, edges, device) -> dict:
         "const_g": t(const_g, torch.float64),
         "sign_g": t(sign_g, torch.float64),
     }
-    cache[key] = tables
-    return tables
 
 
 def _check_edges(edges, topo: Topology) -> np.ndarray | None:

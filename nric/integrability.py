@@ -609,17 +609,12 @@ class _IntegrabilityValues(torch.autograd.Function):
 # --------------------------------------------------------------------------- free functions
 def _topology_index(topo: Topology, name: str, device) -> torch.Tensor:
     """``getattr(topo, name)`` as an int64 tensor on ``device``, built once per topology and device."""
-    key = ("integrability_index", name, str(device))
-    if key not in topo._cache:
-        topo._cache[key] = torch.tensor(np.array(getattr(topo, name)), dtype=torch.long, device=device)
-    return topo._cache[key]
+    return topo.cached(("integrability_index", name, str(device)),
+                       lambda: torch.tensor(np.array(getattr(topo, name)), dtype=torch.long, device=device))
 
 
 def _operator(topo: Topology) -> Integrability:
-    cache = topo._cache
-    if "integrability" not in cache:
-        cache["integrability"] = Integrability(topo)
-    return cache["integrability"]
+    return topo.cached("integrability", lambda: Integrability(topo))
 
 
 def integrability(z, topo: Topology):

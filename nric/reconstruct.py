@@ -167,8 +167,10 @@ class _FramePlan:
 
 def _frame_plan(topo: Topology, seed_faces, device) -> _FramePlan:
     key = ("reconstruct_plan", None if seed_faces is None else tuple(seed_faces.tolist()), str(device))
-    if key in topo._cache:
-        return topo._cache[key]
+    return topo.cached(key, lambda: _build_frame_plan(topo, seed_faces, device))
+
+
+def _build_frame_plan(topo: Topology, seed_faces, device) -> _FramePlan:
     tree = topo.dual_tree if seed_faces is None else topo.make_dual_tree(seed_faces)
     t = lambda a: torch.tensor(np.array(a), dtype=torch.long, device=device)  # noqa: E731
     F = topo.faces
@@ -195,7 +197,7 @@ def _frame_plan(topo: Topology, seed_faces, device) -> _FramePlan:
     step_level = np.searchsorted(offsets, steps + 0, side="right") - 1  # level of every step
     bounds = np.searchsorted(step_level[placing], np.arange(1, tree.n_levels + 1))
     place_slices = [slice(bounds[k - 1], bounds[k]) for k in range(1, tree.n_levels)]
-    plan = _FramePlan(
+    return _FramePlan(
         tree=tree,
         seeds=t(tree.seeds),
         seed_vertices=t(F[tree.seeds]),
@@ -211,8 +213,6 @@ def _frame_plan(topo: Topology, seed_faces, device) -> _FramePlan:
         place_slices=place_slices,
         transition=_transition_tables(topo, via, device) if len(via) else None,
     )
-    topo._cache[key] = plan
-    return plan
 
 
 def _put_rows(X: torch.Tensor, rows: torch.Tensor, values: torch.Tensor) -> torch.Tensor:

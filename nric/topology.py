@@ -24,6 +24,8 @@ one-ring         the faces around an interior vertex in counter-clockwise order 
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -31,7 +33,63 @@ import numpy as np
 
 from .errors import MeshValidationError, NonManifoldError, OrientationError, TopologyMismatchError
 
-__all__ = ["Topology", "DualTree", "check_same_connectivity", "as_topology"]
+__all__ = ["Topology", "DualTree", "check_same_connectivity", "as_topology", "BoundedCache"]
+
+
+class BoundedCache:
+    """A thread-safe mapping of at most ``maxsize`` entries, the least recently used dropped first.
+
+    What modules derive from a :class:`Topology` (index tensors per device, sparsity patterns, reconstruction
+    plans, the integrability operator) is kept here through :meth:`Topology.cached`. Entries are built outside
+    the lock (a build may itself look up other entries, and builds are idempotent: two threads racing for one
+    key build equal values and both get the one stored first). A dropped entry is only built again. A pickled
+    or copied topology gets an empty cache (locks do not travel to other processes).
+    """
+
+    def __init__(self, maxsize: int = 128):
+        self.maxsize = int(maxsize)
+        self._data: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key, build):
+        """The entry for ``key``, made by ``build()`` if there is none."""
+        with self._lock:
+            if key in self._data:
+                self._data.move_to_end(key)
+                return self._data[key]
+        value = build()
+        with self._lock:
+            if key in self._data:  # another thread built it meanwhile: share that one
+                self._data.move_to_end(key)
+                return self._data[key]
+            self._data[key] = value
+            while len(self._data) > self.maxsize:
+                self._data.popitem(last=False)
+            return value
+
+    def __contains__(self, key) -> bool:
+        with self._lock:
+            return key in self._data
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._data)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._data.clear()
+
+    def __reduce__(self):
+        return (type(self), (self.maxsize,))
+
+    def __deepcopy__(self, memo):
+        return type(self)(self.maxsize)
+
+    def __copy__(self):
+        return type(self)(self.maxsize)
+
+    def __repr__(self):
+        return f"BoundedCache({len(self)} of at most {self.maxsize} entries)"
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,7 +147,7 @@ class Topology:
     edge_faces: np.ndarray
     edge_opposite: np.ndarray
     edge_local: np.ndarray
-    _cache: dict = field(default_factory=dict, repr=False)
+    _cache: BoundedCache = field(default_factory=BoundedCache, repr=False)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -196,6 +254,16 @@ class Topology:
         for arr in (F, edges, face_edges, edge_faces, edge_opposite, edge_local):
             arr.setflags(write=False)
         return topo
+
+    def cached(self, key, build):
+        """What ``build()`` derives from this topology, computed once per ``key`` and kept on it.
+
+        The one cache of everything modules derive from the connectivity (index tensors per device, patterns,
+        plans): bounded (least recently used entries dropped first, see :class:`BoundedCache`) and safe to use
+        from several threads. ``key`` must name the module and every input ``build`` depends on besides the
+        topology (a device, an edge selection).
+        """
+        return self._cache.get(key, build)
 
     # ------------------------------------------------------------------ counts
     @property

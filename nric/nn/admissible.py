@@ -43,10 +43,8 @@ DEFAULT_FRACTION = 0.9
 
 
 def _face_index(topo: Topology, device) -> torch.Tensor:
-    key = ("admissible_face_edges", str(device))
-    if key not in topo._cache:
-        topo._cache[key] = torch.as_tensor(topo.face_edges.T.reshape(-1), dtype=torch.long, device=device)
-    return topo._cache[key]
+    return topo.cached(("admissible_face_edges", str(device)),
+                       lambda: torch.as_tensor(topo.face_edges.T.reshape(-1), dtype=torch.long, device=device))
 
 
 def length_box(reference_lengths: torch.Tensor, topo: Topology, fraction: float = DEFAULT_FRACTION) -> torch.Tensor:
