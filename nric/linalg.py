@@ -16,7 +16,12 @@ pivoting is not needed for stability.
 
 from __future__ import annotations
 
+import contextlib
+import importlib.util
 import os
+import tempfile
+import threading
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,21 +81,39 @@ class PatternAssembler:
 
 # --------------------------------------------------------------------------- SPD factorisation
 def available_spd_backends() -> list[str]:
-    """Installed SPD backends, fastest first.
+    """Installed SPD backends, in the order ``"auto"`` prefers them.
 
     ``"cvxopt"`` is CHOLMOD's supernodal Cholesky as bundled with cvxopt (symbolic analysis reused across
-    factorisations of one pattern); ``"cholespy"`` is CHOLMOD through cholespy (on this kind of matrix about
-    ten times slower: it does not use the supernodal path); ``"superlu"`` is scipy's SuperLU, always there.
+    factorisations of one pattern); ``"superlu"`` is scipy's SuperLU, always there; ``"cholespy"`` is CHOLMOD
+    through cholespy, used only when asked for: on this kind of matrix it is no faster than SuperLU (it does not
+    use the supernodal path and redoes the analysis every time; plate121 K = 14: 6.2-7.5 s against 6.6-7.5 s,
+    same iterations and energy), and its CHOLMOD prints a line on stderr for every failed (not positive
+    definite) attempt, which cholespy gives no way to switch off.
+
+    A cvxopt that is installed but cannot be imported (a broken build, a missing shared library) is left out
+    with a :class:`RuntimeWarning` saying so: the solves then run on SuperLU, several times slower.
     """
     out = []
     for name, module in (("cvxopt", "cvxopt.cholmod"), ("cholespy", "cholespy")):
         try:
             __import__(module)
-        except ImportError:
+        except ImportError as exc:
+            if name == "cvxopt" and _installed("cvxopt"):
+                warnings.warn(f"cvxopt is installed but its CHOLMOD cannot be imported ({type(exc).__name__}: "
+                              f"{exc}); sparse factorisations fall back to scipy's SuperLU (several times "
+                              "slower)", RuntimeWarning, stacklevel=3)
             continue
         out.append(name)
-    out.append("superlu")
+    out.insert(len(out) - ("cholespy" in out), "superlu")
     return out
+
+
+def _installed(package: str) -> bool:
+    """Whether ``package`` can be found (imported or not); False where it is hidden (``sys.modules`` None)."""
+    try:
+        return importlib.util.find_spec(package) is not None
+    except (ImportError, ValueError):
+        return False
 
 
 def _default_backend() -> str:
@@ -98,6 +121,30 @@ def _default_backend() -> str:
     if env:
         return env
     return available_spd_backends()[0]
+
+
+# cvxopt's CHOLMOD reads the module-global dict ``cholmod.options`` at every call (it has no per-call options)
+# into one global CHOLMOD state. nric needs its defaults (supernodal LL^T, which reports a matrix that is not
+# positive definite; AMD compared with the given ordering; print level 0): a caller's own settings are set
+# aside for the duration of a call and put back, under this lock so that nric's calls from several threads
+# never interleave the save and the restore. cvxopt holds the GIL through each call, so the call itself is
+# atomic with respect to other Python threads.
+_CVXOPT_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def _cvxopt_defaults(cholmod):
+    with _CVXOPT_LOCK:
+        options = cholmod.options
+        saved = dict(options) if options else None
+        if saved:
+            options.clear()
+        try:
+            yield
+        finally:
+            if saved:
+                options.clear()
+                options.update(saved)
 
 
 @dataclass
@@ -143,8 +190,9 @@ class SPDSolver:
 
     def __init__(self, backend: str = "auto", ordering=None):
         self.backend = _default_backend() if backend == "auto" else backend
-        if self.backend == "cholmod":  # older spelling
-            self.backend = available_spd_backends()[0] if available_spd_backends()[0] != "superlu" else "superlu"
+        if self.backend == "cholmod":  # older spelling: a CHOLMOD backend if one is installed
+            cholmods = [name for name in available_spd_backends() if name != "superlu"]
+            self.backend = cholmods[0] if cholmods else "superlu"
         if self.backend not in ("cvxopt", "cholespy", "superlu"):
             source = "$NRIC_SPD_BACKEND" if backend == "auto" else "backend"
             raise ValueError(f"{source} must be 'auto', 'cvxopt', 'cholespy' or 'superlu', got {self.backend!r}")
@@ -202,17 +250,17 @@ class SPDSolver:
                 pattern.sort_indices()
                 data = self._embed(lower, keys)
                 S = cvxopt.spmatrix(data, pattern.indices.astype(np.int64), cols, (n, n))
-                cholmod.options["supernodal"] = 2
-                if self.ordering is not None and len(self.ordering) == n:
-                    F = cholmod.symbolic(S, p=cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i"))
-                else:
-                    F = cholmod.symbolic(S)
+                with _cvxopt_defaults(cholmod):
+                    if self.ordering is not None and len(self.ordering) == n:
+                        F = cholmod.symbolic(S, p=cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i"))
+                    else:
+                        F = cholmod.symbolic(S)
                 self._symbolic = sym = (n, pattern.indptr, pattern.indices, S, F, keys)
         S, F = sym[3], sym[4]
         S.V = cvxopt.matrix(np.asarray(data, np.float64))
-        cholmod.options["supernodal"] = 2
         try:
-            cholmod.numeric(S, F)
+            with _cvxopt_defaults(cholmod):
+                cholmod.numeric(S, F)
         except ArithmeticError as exc:
             raise NotPositiveDefiniteError(f"CHOLMOD: not positive definite (column {exc})") from None
         return _CvxoptFactor(F)
@@ -264,7 +312,8 @@ class _CvxoptFactor:
         from cvxopt import cholmod
 
         B = cvxopt.matrix(np.ascontiguousarray(b, dtype=np.float64))
-        cholmod.solve(self.factor, B)
+        with _cvxopt_defaults(cholmod):
+            cholmod.solve(self.factor, B)
         return np.array(B).reshape(np.shape(b))
 
 
@@ -361,10 +410,18 @@ def _cached_order(G: sp.csr_matrix, compute):
     perm = np.asarray(compute(), np.int64)
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
-        np.save(tmp, perm, allow_pickle=False)
-        os.replace(tmp, path)
-        entries = sorted(folder.glob("metis-nd-*.npy"), key=lambda f: f.stat().st_mtime)
+        # A name of its own for every writer (threads of one process included), outside the pattern that the
+        # pruning below globs, so that no writer removes or overwrites another's file before its rename.
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp", dir=folder)
+        try:
+            with os.fdopen(fd, "wb") as handle:
+                np.save(handle, perm, allow_pickle=False)
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+        entries = sorted(folder.glob("metis-nd-*.npy"), key=_mtime_or_zero)
         for old in entries[:-_CACHED_ORDERS_KEPT]:  # a bounded cache: the least recently written go
             old.unlink(missing_ok=True)
     except OSError:
@@ -372,37 +429,26 @@ def _cached_order(G: sp.csr_matrix, compute):
     return perm
 
 
+def _mtime_or_zero(path) -> float:
+    try:
+        return path.stat().st_mtime
+    except OSError:  # removed meanwhile by another process pruning the same folder
+        return 0.0
+
+
 def _cholmod(A: sp.csr_matrix, n: int):
     from cholespy import CholeskySolverD, MatrixType
 
+    # CHOLMOD prints a warning line on stderr for every failed attempt, and cholespy gives no control of its
+    # print level; the library never redirects the process's file descriptors (other threads write there too),
+    # which is why "auto" does not choose cholespy (see available_spd_backends).
     try:
-        with _quiet_c_stderr():  # CHOLMOD prints a warning line on every failed attempt
-            solver = CholeskySolverD(
-                n, A.indptr.astype(np.int32), A.indices.astype(np.int32), A.data.astype(np.float64), MatrixType.CSR
-            )
+        solver = CholeskySolverD(
+            n, A.indptr.astype(np.int32), A.indices.astype(np.int32), A.data.astype(np.float64), MatrixType.CSR
+        )
     except ValueError as exc:  # "Matrix is not positive definite!"
         raise NotPositiveDefiniteError(str(exc)) from None
     return _CholmodFactor(solver, n)
-
-
-class _quiet_c_stderr:
-    """Redirect the C-level stderr to /dev/null for the duration (Python's sys.stderr is unaffected)."""
-
-    def __enter__(self):
-        try:
-            self._saved = os.dup(2)
-            self._null = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(self._null, 2)
-        except OSError:
-            self._saved = None
-        return self
-
-    def __exit__(self, *exc):
-        if self._saved is not None:
-            os.dup2(self._saved, 2)
-            os.close(self._saved)
-            os.close(self._null)
-        return False
 
 
 def _superlu_symmetric(A: sp.csc_matrix, permc_spec: str):
