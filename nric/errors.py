@@ -1,7 +1,10 @@
 """Exceptions and warnings raised by nric.
 
-Every user-facing error subclasses :class:`ValueError` (or :class:`OSError` for files), so callers can catch
-the standard type, and names the argument, what was expected, what was got and where.
+Every error about the caller's input subclasses :class:`ValueError` through :class:`NRICError` (or is an
+:class:`OSError` for files), so callers can catch the standard type, and names the argument, what was expected,
+what was got and where. A computation whose own invariant breaks raises :class:`NRICInternalError` (a
+:class:`RuntimeError`, never an :class:`NRICError`): that is a bug in nric, not the caller's mistake, and the
+command line reports it with exit code 3 instead of 2.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ __all__ = [
     "OrientationError",
     "TopologyMismatchError",
     "InadmissibleNRICError",
+    "NRICInternalError",
     "ConvergenceWarning",
     "MeshQualityWarning",
 ]
@@ -40,6 +44,11 @@ class TopologyMismatchError(MeshValidationError):
 
 class InadmissibleNRICError(NRICError):
     """NRIC that no mesh can have: a triangle inequality fails, a length is not positive, a value is NaN."""
+
+
+class NRICInternalError(RuntimeError):
+    """An invariant a computation relies on broke (a matrix that must be positive definite is not, a table is
+    inconsistent): a bug in nric, whatever the input was."""
 
 
 class ConvergenceWarning(UserWarning):

@@ -38,7 +38,7 @@ import scipy.sparse as sp
 from ..errors import ConvergenceWarning, NRICError
 from ..linalg import SPDSolver
 from .newton import _as_mask, _as_start, newton_minimize
-from .problem import SolverResult, SolverStats
+from .problem import NUMERICAL_ERRORS, SolverResult, SolverStats
 
 __all__ = ["augmented_lagrangian"]
 
@@ -157,6 +157,7 @@ def augmented_lagrangian(
                       mu_max=mu_max, inner_max_iter=inner_max_iter)
     stats = SolverStats()
     spd = SPDSolver(spd_backend)
+    stats.spd_backend = spd.backend
     free = None if fixed is None else (~fixed).astype(np.float64)
     t_start = time.perf_counter()
 
@@ -193,43 +194,51 @@ def augmented_lagrangian(
         return violation <= tol_constraint and float(np.abs(grad_LA).max(initial=0.0)) / reference <= tol_optimality
 
     info = record(0, 0)
+    # What the last outer iteration ended with: a numerical failure in the next one returns to it.
+    kept = (x, grad_LA, violation, lam_estimate, info)
     failed_inner = None
     stalled = 0  # consecutive outer iterations in which the inner solver could not move x
     k = 0
-    while k < max_outer and not converged():
-        if max_time is not None and time.perf_counter() - t_start > max_time:
-            failed_inner = f"time limit of {max_time:g} s reached"
-            break
-        k += 1
-        functional.lam, functional.mu = lam, mu
-        inner = newton_minimize(functional, x, tol=tau, relative=False, max_iter=inner_max_iter, fixed=fixed,
-                                spd=spd, stats=stats, caller=caller, **_INNER)
-        stats.n_inner_iterations += inner.n_iterations
-        stalled = stalled + 1 if np.array_equal(inner.x, x) else 0
-        # inner.g is the masked grad L_A at inner.x for this lam and mu: no re-evaluation needed.
-        x, grad_LA = inner.x, inner.g
-        c = np.asarray(problem.constraints(x, 0), dtype=np.float64)
-        violation, lam_estimate = float(np.abs(c).max(initial=0.0)), lam - mu * c
-        if inner.reason == "shift":
-            failed_inner = inner.message
-        elif violation <= eta:
-            lam = lam_estimate
-            eta = max(eta / mu ** eta_exponent, tol_constraint)
-            tau = max(tau / mu, tol_optimality)
-        elif mu != mu_max:
-            mu = min(mu_max, penalty_factor * mu)
-            eta = max(mu ** -0.1, tol_constraint)
-            tau = max(1.0 / mu, tol_optimality)
-        info = record(k, inner.n_iterations)
-        if failed_inner is not None:
-            break
-        if stalled >= _STALL_OUTER and not converged():
-            # x has not moved for several subproblems: the multiplier and penalty updates alone cannot reach
-            # the tolerances, which are below what rounding lets the subproblems resolve.
-            failed_inner = (f"stalled at the precision floor: x unchanged for {stalled} outer iterations "
-                            f"(max |c| = {violation:.2e}, relative max |grad L_A| = "
-                            f"{info['relative_optimality']:.2e})")
-            break
+    try:
+        while k < max_outer and not converged():
+            if max_time is not None and time.perf_counter() - t_start > max_time:
+                failed_inner = f"time limit of {max_time:g} s reached"
+                break
+            k += 1
+            functional.lam, functional.mu = lam, mu
+            inner = newton_minimize(functional, x, tol=tau, relative=False, max_iter=inner_max_iter, fixed=fixed,
+                                    spd=spd, stats=stats, caller=caller, **_INNER)
+            stats.n_inner_iterations += inner.n_iterations
+            stalled = stalled + 1 if np.array_equal(inner.x, x) else 0
+            # inner.g is the masked grad L_A at inner.x for this lam and mu: no re-evaluation needed.
+            x, grad_LA = inner.x, inner.g
+            c = np.asarray(problem.constraints(x, 0), dtype=np.float64)
+            violation, lam_estimate = float(np.abs(c).max(initial=0.0)), lam - mu * c
+            if inner.reason == "shift":
+                failed_inner = inner.message
+            elif violation <= eta:
+                lam = lam_estimate
+                eta = max(eta / mu ** eta_exponent, tol_constraint)
+                tau = max(tau / mu, tol_optimality)
+            elif mu != mu_max:
+                mu = min(mu_max, penalty_factor * mu)
+                eta = max(mu ** -0.1, tol_constraint)
+                tau = max(1.0 / mu, tol_optimality)
+            info = record(k, inner.n_iterations)
+            kept = (x, grad_LA, violation, lam_estimate, info)
+            if failed_inner is not None:
+                break
+            if stalled >= _STALL_OUTER and not converged():
+                # x has not moved for several subproblems: the multiplier and penalty updates alone cannot reach
+                # the tolerances, which are below what rounding lets the subproblems resolve.
+                failed_inner = (f"stalled at the precision floor: x unchanged for {stalled} outer iterations "
+                                f"(max |c| = {violation:.2e}, relative max |grad L_A| = "
+                                f"{info['relative_optimality']:.2e})")
+                break
+    except NUMERICAL_ERRORS as exc:
+        x, grad_LA, violation, lam_estimate, info = kept
+        failed_inner = f"a numerical error ({type(exc).__name__}: {exc})"
+        k = info["iteration"] + 1
 
     success = failed_inner is None and converged()
     if success:

@@ -32,7 +32,7 @@ import scipy.sparse as sp
 
 from ..errors import ConvergenceWarning, NRICError
 from ..linalg import NotPositiveDefiniteError, SPDSolver
-from .problem import SolverResult, SolverStats
+from .problem import NUMERICAL_ERRORS, SolverResult, SolverStats
 
 __all__ = ["line_search_newton", "armijo_step_length"]
 
@@ -109,24 +109,38 @@ def line_search_newton(
                              step_max=step_max, step_min=step_min)
     stats = SolverStats()
     spd = SPDSolver(spd_backend)
+    stats.spd_backend = spd.backend
     t_start = time.perf_counter()
+    last = []  # the latest iterate and its gradient, what a numerical failure after it returns
 
     def record(iteration, x_now, info):
         info["time"] = time.perf_counter() - t_start
         stats.history.append(info)
+        last[:] = [x_now, info]
         if callback is not None:
             callback(iteration, x_now, info)
 
-    outcome = newton_minimize(
-        problem.objective, x, tol=tol, relative=relative, max_iter=max_iter, fixed=fixed,
-        shift_beta=shift_beta, shift_increase=shift_increase, max_shift_tries=max_shift_tries, sigma=sigma,
-        step_max=step_max, step_min=step_min, spd=spd, stats=stats, on_iteration=record,
-        caller="line_search_newton",
-    )
+    try:
+        outcome = newton_minimize(
+            problem.objective, x, tol=tol, relative=relative, max_iter=max_iter, fixed=fixed,
+            shift_beta=shift_beta, shift_increase=shift_increase, max_shift_tries=max_shift_tries, sigma=sigma,
+            step_max=step_max, step_min=step_min, spd=spd, stats=stats, on_iteration=record,
+            caller="line_search_newton",
+        )
+    except NUMERICAL_ERRORS as exc:
+        if not last:
+            raise
+        x_last, info = last
+        k = int(info["iteration"])
+        # The gradient itself is not kept (only its norm): its max-norm is at most the 2-norm reported.
+        outcome = NewtonOutcome(x_last, info["f"], np.full(problem.n, np.nan), "numerical",
+                                f"stopped at iteration {k + 1} by a numerical error ({type(exc).__name__}: {exc})",
+                                k + 1)
     stats.n_iterations = outcome.n_iterations
     stats.n_factorizations = spd.n_factorizations
     success = outcome.reason == "converged"
-    optimality = float(np.abs(outcome.g).max(initial=0.0))
+    optimality = float(np.abs(outcome.g).max(initial=0.0)) if outcome.reason != "numerical" else \
+        float(last[1]["gradient_norm"])
     if not success and warn:
         warnings.warn(f"line_search_newton: {outcome.message}", ConvergenceWarning, stacklevel=2)
     return SolverResult(x=outcome.x, fun=float(outcome.f), lam=None, constraint_violation=0.0,
@@ -139,7 +153,8 @@ class NewtonOutcome:
     """What :func:`newton_minimize` ends with.
 
     ``reason`` is one of ``"converged"``, ``"max_iter"``, ``"line_search"`` (no admissible step length),
-    ``"shift"`` (the Hessian could not be made positive definite within ``max_shift_tries``).
+    ``"shift"`` (the Hessian could not be made positive definite within ``max_shift_tries``), ``"numerical"``
+    (:func:`line_search_newton` only: a numerical error ended the iteration, ``g`` is then unknown, NaN).
     ``g`` is the (masked) gradient at ``x``.
     """
 

@@ -23,9 +23,10 @@ import numpy as np
 
 __all__ = ["SolverResult", "SolverStats", "NUMERICAL_ERRORS", "failed_result"]
 
-# Numerical failures deep inside a solve (a factorisation of non-finite values, an overflow) end as a
-# success=False result at the public entry points, never as one of these escaping them.
-NUMERICAL_ERRORS = (np.linalg.LinAlgError, FloatingPointError, OverflowError, ZeroDivisionError)
+# Numerical failures deep inside a solve (a factorisation of non-finite values, an overflow) end the solve with
+# a success=False result that keeps the best iterate, its statistics and history, never as one of these
+# escaping it. ZeroDivisionError and IndexError are not among them: in this code they are bugs, and surface.
+NUMERICAL_ERRORS = (np.linalg.LinAlgError, FloatingPointError, OverflowError)
 
 
 @dataclass
@@ -39,6 +40,7 @@ class SolverStats:
     n_hessian_evaluations: int = 0
     max_shift: float = 0.0
     history: list = field(default_factory=list)
+    spd_backend: str | None = None  # the factorisation backend the solve used ("cvxopt", "superlu", ...)
 
 
 @dataclass
@@ -76,7 +78,8 @@ class SolverResult:
 
 
 def failed_result(x0, fun, m, exc) -> SolverResult:
-    """A ``success=False`` result at the start point for a solve that raised one of ``NUMERICAL_ERRORS``."""
+    """A ``success=False`` result at the start point for a solve that raised one of ``NUMERICAL_ERRORS`` before
+    its first iterate (the solvers themselves end a solve that fails later at its best iterate)."""
     return SolverResult(x=np.array(x0, np.float64), fun=float(fun), lam=np.zeros(m) if m else None,
                         constraint_violation=float("inf"), optimality=float("inf"), success=False,
                         message=f"the solver failed with a numerical error ({type(exc).__name__}: {exc})",

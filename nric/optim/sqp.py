@@ -35,10 +35,10 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import ConvergenceWarning, NRICError
+from ..errors import ConvergenceWarning, NRICError, NRICInternalError
 from ..linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_order
 from .newton import _VALUE_NOISE
-from .problem import SolverResult, SolverStats
+from .problem import NUMERICAL_ERRORS, SolverResult, SolverStats
 
 __all__ = ["kkt_newton"]
 
@@ -103,6 +103,7 @@ def kkt_newton(
     x = np.array(x0, dtype=np.float64)
     stats = SolverStats()
     spd = SPDSolver(spd_backend)
+    stats.spd_backend = spd.backend
     m = problem.m
     t_start = time.perf_counter()
     max_factorizations = 10 * max_iter if max_factorizations is None else int(max_factorizations)
@@ -116,6 +117,8 @@ def kkt_newton(
         c, J = problem.constraints(x, 1)
         if not np.all(np.isfinite(c)):
             raise NRICError("kkt_newton: the constraints are not finite at the start point x0")
+        if not np.all(np.isfinite(J.data)):
+            raise NRICError("kkt_newton: the constraint Jacobian is not finite at the start point x0")
     else:
         c, J = np.zeros(0), sp.csr_matrix((0, len(x)))
     projector = _MultiplierProjector(spd.backend) if m else None
@@ -150,162 +153,177 @@ def kkt_newton(
     def factorizations():  # of the KKT matrix: what the cap limits and the result reports
         return spd.n_factorizations
 
-    for it in range(max_iter + 1):
-        grad_L = g - J.T @ lam if m else g
-        viol = float(np.abs(c).max(initial=0.0))
-        opt = float(np.abs(grad_L).max(initial=0.0))
-        stats.history.append({"iteration": it, "f": float(f), "violation": viol, "optimality": opt,
-                              "time": time.perf_counter() - t_start})
-        if callback is not None:
-            callback(it, x, stats.history[-1])
-        error = max(viol / tol_constraint, opt / (tol_optimality * scale))
-        if best is None or error < best[0]:
-            best = (error, x, f, g, c, J, lam, viol, opt)
-        if error <= 1.0:
-            success, message = True, f"converged in {it} iterations"
-            break
-        merits.append(f + nu * float(np.abs(c).sum()))
-        if it == max_iter:
-            break
-        if factorizations() >= max_factorizations:
-            message = f"factorisation limit of {max_factorizations} reached after {it} iterations"
-            break
-        if max_time is not None and time.perf_counter() - t_start > max_time:
-            message = f"time limit of {max_time:g} s reached after {it} iterations"
-            break
-        if watch is None and _stalled(merits, noise.merit(f, nu), [h["violation"] for h in stats.history],
-                                      [h["optimality"] for h in stats.history]):
-            _, x_b, _, g_b, c_b, J_b, lam_b, viol_b, opt_b = best
-            viol_floor, opt_floor = _precision_floor(problem, x_b, lam_b, g_b, c_b, J_b, m, stats)
-            if viol_b <= max(tol_constraint, 100 * viol_floor) and opt_b <= max(tol_optimality * scale,
-                                                                                100 * opt_floor):
-                success = True
-                message = (f"converged to the precision floor in {it} iterations (max |c| = {viol_b:.2e}, "
-                           f"max |grad L| = {opt_b:.2e}; rounding alone moves them by {viol_floor:.1e} and "
-                           f"{opt_floor:.1e})")
-                _, x, f, g, c, J, lam, viol, opt = best
-            else:
-                stuck = (f"no progress for {_STALL_WINDOW} iterations above the precision floor "
-                         f"(rounding level {viol_floor:.1e} for |c|, {opt_floor:.1e} for |grad L|)")
-                stalled = True
-            break
-        stats.n_iterations += 1
-
-        # The Hessian of L takes the multipliers of the last KKT solve as they are. Along exactly redundant
-        # constraints (six per shape on closed surfaces) they are pinned to the minimum-norm values by the
-        # solve's Tikhonov anchor; elsewhere, also along nearly redundant combinations, they are what the KKT
-        # system determines. Projecting them to damped minimum-norm values instead made the Hessian
-        # inexact there: finger K = 4 took 12 instead of 9 iterations, a 5186-vertex capsule 5 instead of 4.
-        HC = problem.constraint_hessian(x, lam) if m else None
-        Jm = J if m else None
-        if system is None or not system.matches(H, HC, Jm):
-            system = _AugmentedSystem(H, HC, Jm)
-            if spd.ordering is None:
-                # METIS on the quotient graph of the problem's groups (the length and angle of one edge in one
-                # shape) is cheaper to compute; on the full graph it gives the factor with less fill, which pays
-                # from about 2e4 unknowns on (finger K = 8: 95 -> 65 s; plate121 K = 14: 0.88 -> 1.12 s).
-                groups = getattr(problem, "dof_groups", None) if len(x) < _FULL_ORDERING_SIZE else None
-                pattern = system.pattern(H, HC, Jm)
-                spd.ordering = nested_dissection_order(pattern, groups)
-                spd.expect_pattern(pattern)
-        system.new_iterate(Jm)
-        accepted, newton = None, None
-        for attempt in range(1 + _MAX_RECOVERY):
-            # attempt 0: the Newton step; later attempts: a larger shift (shorter, more gradient-like steps,
-            # as a shrinking trust region would give) after a failed line search.
-            factor, shift, rho = _factorize_with_shift(system, H, HC, Jm, rho_ratio, memory, spd, stats,
-                                                       max_shift_tries, escalate=attempt,
-                                                       max_factorizations=max_factorizations)
-            if factor is None:
-                if factorizations() >= max_factorizations:
-                    capped = True
+    try:
+        for it in range(max_iter + 1):
+            grad_L = g - J.T @ lam if m else g
+            viol = float(np.abs(c).max(initial=0.0))
+            opt = float(np.abs(grad_L).max(initial=0.0))
+            stats.history.append({"iteration": it, "f": float(f), "violation": viol, "optimality": opt,
+                                  "time": time.perf_counter() - t_start})
+            if callback is not None:
+                callback(it, x, stats.history[-1])
+            error = max(viol / tol_constraint, opt / (tol_optimality * scale))
+            if best is None or error < best[0]:
+                best = (error, x, f, g, c, J, lam, viol, opt)
+            if error <= 1.0:
+                success, message = True, f"converged in {it} iterations"
                 break
-            rtol = min(1e-3, max(viol, opt / scale) ** 2.0) if m else 0.0
-            dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam, stats=stats, rtol=rtol,
-                                     residual_floor=0.1 * tol_constraint,
-                                     anchor=projector.project(J, lam) if m else None)
-            # l1 merit: penalty above the multipliers' size makes dx a descent direction.
-            lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
-            nu = max(nu, 1.1 * lam_size + 1e-8)
-            if attempt == 0:
-                newton = (x + dx, lam_new, float(g @ dx) - nu * float(np.abs(c).sum()))
-                if watch is not None:  # watchdog: full Newton steps, judged against the saved point later
-                    accepted = (newton[0], 1.0)
-                    break
-            accepted = _line_search(problem, x, f, g, c, J, dx, nu, noise, m, stats, factor, rho)
-            if accepted is not None:
+            merits.append(f + nu * float(np.abs(c).sum()))
+            if it == max_iter:
                 break
             if factorizations() >= max_factorizations:
+                message = f"factorisation limit of {max_factorizations} reached after {it} iterations"
                 break
-        if watch is None and m and watchdog_pause == 0 and newton is not None and (
-                accepted is None or accepted[1] < 1.0):
-            # The merit function rejected or cut the Newton step. Near a solution that is often the Maratos
-            # effect (or a merit too coarse for the step), not a bad step: take it anyway and check within
-            # _WATCHDOG steps that the merit has fallen below the saved point's; otherwise return there and
-            # take the cut step (Chamberlain, Powell, Lemarechal, Pedersen 1982). Seen membrane-dominated:
-            # step lengths of 2e-4 for 20 iterations, where full steps converge in four.
-            watch = {"state": (x, f, g, H, c, J, lam), "cut_step": accepted, "lam_cut": lam_new, "nu": nu,
-                     "f0": f, "c1": float(np.abs(c).sum()), "slope": newton[2], "left": _WATCHDOG,
-                     "residuals": (viol, opt)}
-            accepted = (newton[0], 1.0)
-            lam_new = newton[1]
-        elif watch is not None and newton is not None and accepted is not None:
-            lam_new = newton[1]
-        watchdog_pause = max(watchdog_pause - 1, 0)
-        if accepted is None and m and viol > tol_constraint:
-            accepted = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats)
-            if accepted is not None:
-                lam_new = lam
-        if accepted is None and capped:
-            message = f"factorisation limit of {max_factorizations} reached after {it} iterations"
-            break
-        if accepted is None:
-            if factor is None:
-                stuck = "the KKT matrix could not be made positive definite on the constraint null space"
-            else:
-                stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
-            break
-        x_new, alpha = accepted
-        state = _evaluate(problem, x_new, m, stats, projector)
-        if watch is not None:
-            phi_new = state[1] + nu * float(np.abs(state[4]).sum()) if np.isfinite(state[1]) else np.inf
-            phi_saved = watch["f0"] + nu * watch["c1"]
-            if np.isfinite(phi_new):
-                (v_new, o_new), (v_old, o_old) = _kkt_residuals(state, m, lam_new), watch["residuals"]
-                improved = v_new <= v_old and o_new <= o_old
-            else:
-                improved = False
-            if phi_new <= phi_saved + 1e-4 * watch["slope"] + noise.merit(watch["f0"], nu) or improved:
-                watch = None  # the detour paid off: a lower merit, or both KKT residuals below the saved ones
-            else:
-                watch["left"] -= 1
-                if watch["left"] <= 0 or not np.isfinite(phi_new):
-                    x, f, g, H, c, J, lam = watch["state"]
-                    cut_step, lam_new = watch["cut_step"], watch["lam_cut"]
-                    # The merit penalty goes back with the point: raised by the rejected excursion's multipliers,
-                    # it held every later step to tiny lengths until the stall test gave up (the circle problem
-                    # from zero multipliers). Its merits stay in the stall window: dropping them measured 14 ->
-                    # 20 iterations on slivers of aspect 1e4.
-                    nu = watch["nu"]
-                    watch, watchdog_pause = None, _WATCHDOG
-                    if m:
-                        projector.update(J)
-                    if cut_step is None:
-                        saved_viol = float(np.abs(c).max(initial=0.0))
-                        cut_step = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats) \
-                            if m and saved_viol > tol_constraint else None
-                        lam_new = lam
-                    if cut_step is None:
-                        stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
+            if max_time is not None and time.perf_counter() - t_start > max_time:
+                message = f"time limit of {max_time:g} s reached after {it} iterations"
+                break
+            if watch is None and _stalled(merits, noise.merit(f, nu), [h["violation"] for h in stats.history],
+                                          [h["optimality"] for h in stats.history]):
+                _, x_b, _, g_b, c_b, J_b, lam_b, viol_b, opt_b = best
+                viol_floor, opt_floor = _precision_floor(problem, x_b, lam_b, g_b, c_b, J_b, m, stats)
+                if viol_b <= max(tol_constraint, 100 * viol_floor) and opt_b <= max(tol_optimality * scale,
+                                                                                    100 * opt_floor):
+                    success = True
+                    message = (f"converged to the precision floor in {it} iterations (max |c| = {viol_b:.2e}, "
+                               f"max |grad L| = {opt_b:.2e}; rounding alone moves them by {viol_floor:.1e} and "
+                               f"{opt_floor:.1e})")
+                    _, x, f, g, c, J, lam, viol, opt = best
+                else:
+                    stuck = (f"no progress for {_STALL_WINDOW} iterations above the precision floor "
+                             f"(rounding level {viol_floor:.1e} for |c|, {opt_floor:.1e} for |grad L|)")
+                    stalled = True
+                break
+            stats.n_iterations += 1
+
+            # The Hessian of L takes the multipliers of the last KKT solve as they are. Along exactly redundant
+            # constraints (six per shape on closed surfaces) they are pinned to the minimum-norm values by the
+            # solve's Tikhonov anchor; elsewhere, also along nearly redundant combinations, they are what the KKT
+            # system determines. Projecting them to damped minimum-norm values instead made the Hessian
+            # inexact there: finger K = 4 took 12 instead of 9 iterations, a 5186-vertex capsule 5 instead of 4.
+            HC = problem.constraint_hessian(x, lam) if m else None
+            Jm = J if m else None
+            if system is None or not system.matches(H, HC, Jm):
+                system = _AugmentedSystem(H, HC, Jm)
+                if spd.ordering is None:
+                    # METIS on the quotient graph of the problem's groups (the length and angle of one edge in one
+                    # shape) is cheaper to compute; on the full graph it gives the factor with less fill, which pays
+                    # from about 2e4 unknowns on (finger K = 8: 95 -> 65 s; plate121 K = 14: 0.88 -> 1.12 s).
+                    groups = getattr(problem, "dof_groups", None) if len(x) < _FULL_ORDERING_SIZE else None
+                    pattern = system.pattern(H, HC, Jm)
+                    spd.ordering = nested_dissection_order(pattern, groups)
+                    spd.expect_pattern(pattern)
+            system.new_iterate(Jm)
+            accepted, newton = None, None
+            for attempt in range(1 + _MAX_RECOVERY):
+                # attempt 0: the Newton step; later attempts: a larger shift (shorter, more gradient-like steps,
+                # as a shrinking trust region would give) after a failed line search.
+                factor, shift, rho = _factorize_with_shift(system, H, HC, Jm, rho_ratio, memory, spd, stats,
+                                                           max_shift_tries, escalate=attempt,
+                                                           max_factorizations=max_factorizations)
+                if factor is None:
+                    if factorizations() >= max_factorizations:
+                        capped = True
+                    break
+                rtol = min(1e-3, max(viol, opt / scale) ** 2.0) if m else 0.0
+                dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam, stats=stats, rtol=rtol,
+                                         residual_floor=0.1 * tol_constraint,
+                                         anchor=projector.project(J, lam) if m else None)
+                # l1 merit: penalty above the multipliers' size makes dx a descent direction.
+                lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
+                nu = max(nu, 1.1 * lam_size + 1e-8)
+                if attempt == 0:
+                    newton = (x + dx, lam_new, float(g @ dx) - nu * float(np.abs(c).sum()))
+                    if watch is not None:  # watchdog: full Newton steps, judged against the saved point later
+                        accepted = (newton[0], 1.0)
                         break
-                    x_new, alpha = cut_step
-                    state = _evaluate(problem, x_new, m, stats, projector)
-        lam_old = lam
-        x, f, g, H, c, J = state[:6]
-        if m:
-            # The multipliers of the full step are as valid an estimate as the damped ones; keep the better.
-            lam_damped = lam_old + alpha * (lam_new - lam_old)
-            lam = min((lam_damped, lam_new), key=lambda v: float(np.abs(g - J.T @ v).max(initial=0.0)))
+                accepted = _line_search(problem, x, f, g, c, J, dx, nu, noise, m, stats, factor, rho)
+                if accepted is not None:
+                    break
+                if factorizations() >= max_factorizations:
+                    break
+            if watch is None and m and watchdog_pause == 0 and newton is not None and (
+                    accepted is None or accepted[1] < 1.0):
+                # The merit function rejected or cut the Newton step. Near a solution that is often the Maratos
+                # effect (or a merit too coarse for the step), not a bad step: take it anyway and check within
+                # _WATCHDOG steps that the merit has fallen below the saved point's; otherwise return there and
+                # take the cut step (Chamberlain, Powell, Lemarechal, Pedersen 1982). Seen membrane-dominated:
+                # step lengths of 2e-4 for 20 iterations, where full steps converge in four.
+                watch = {"state": (x, f, g, H, c, J, lam), "cut_step": accepted, "lam_cut": lam_new, "nu": nu,
+                         "f0": f, "c1": float(np.abs(c).sum()), "slope": newton[2], "left": _WATCHDOG,
+                         "residuals": (viol, opt)}
+                accepted = (newton[0], 1.0)
+                lam_new = newton[1]
+            elif watch is not None and newton is not None and accepted is not None:
+                lam_new = newton[1]
+            watchdog_pause = max(watchdog_pause - 1, 0)
+            if accepted is None and m and viol > tol_constraint:
+                accepted = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats)
+                if accepted is not None:
+                    lam_new = lam
+            if accepted is None and capped:
+                message = f"factorisation limit of {max_factorizations} reached after {it} iterations"
+                break
+            if accepted is None:
+                if factor is None:
+                    stuck = "the KKT matrix could not be made positive definite on the constraint null space"
+                else:
+                    stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
+                break
+            x_new, alpha = accepted
+            state = _evaluate(problem, x_new, m, stats, projector)
+            if watch is not None:
+                phi_new = state[1] + nu * float(np.abs(state[4]).sum()) if np.isfinite(state[1]) else np.inf
+                phi_saved = watch["f0"] + nu * watch["c1"]
+                if np.isfinite(phi_new):
+                    (v_new, o_new), (v_old, o_old) = _kkt_residuals(state, m, lam_new), watch["residuals"]
+                    improved = v_new <= v_old and o_new <= o_old
+                else:
+                    improved = False
+                if phi_new <= phi_saved + 1e-4 * watch["slope"] + noise.merit(watch["f0"], nu) or improved:
+                    watch = None  # the detour paid off: a lower merit, or both KKT residuals below the saved ones
+                else:
+                    watch["left"] -= 1
+                    if watch["left"] <= 0 or not np.isfinite(phi_new):
+                        x, f, g, H, c, J, lam = watch["state"]
+                        cut_step, lam_new = watch["cut_step"], watch["lam_cut"]
+                        # The merit penalty goes back with the point: raised by the rejected excursion's multipliers,
+                        # it held every later step to tiny lengths until the stall test gave up (the circle problem
+                        # from zero multipliers). Its merits stay in the stall window: dropping them measured 14 ->
+                        # 20 iterations on slivers of aspect 1e4.
+                        nu = watch["nu"]
+                        watch, watchdog_pause = None, _WATCHDOG
+                        if m:
+                            projector.update(J)
+                        if cut_step is None:
+                            saved_viol = float(np.abs(c).max(initial=0.0))
+                            cut_step = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats) \
+                                if m and saved_viol > tol_constraint else None
+                            lam_new = lam
+                        if cut_step is None:
+                            stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
+                            break
+                        x_new, alpha = cut_step
+                        state = _evaluate(problem, x_new, m, stats, projector)
+            if not np.isfinite(state[1]):
+                # The merit was finite there but the derivatives are not (_evaluate): no Newton step can be
+                # taken from that point, so it is not taken (and the multiplier projector is never left with a
+                # factor of an earlier Jacobian).
+                stuck = f"the derivatives are not finite at the point accepted at iteration {it}"
+                break
+            lam_old = lam
+            x, f, g, H, c, J = state[:6]
+            if m:
+                # The multipliers of the full step are as valid an estimate as the damped ones; keep the better.
+                lam_damped = lam_old + alpha * (lam_new - lam_old)
+                lam = min((lam_damped, lam_new), key=lambda v: float(np.abs(g - J.T @ v).max(initial=0.0)))
+    except NUMERICAL_ERRORS as exc:
+        # A numerical failure mid-solve (an overflow, a factorisation of non-finite values that escaped the
+        # checks) ends the solve at its best iterate, with the statistics and history so far.
+        if best is None:
+            raise
+        stuck, success = None, False
+        message = f"stopped at iteration {stats.n_iterations} by a numerical error ({type(exc).__name__}: {exc})"
+        error, x, f, g, c, J, lam, viol, opt = best
 
     if stuck is not None:
         error, x, f, g, c, J, lam, viol, opt = best
@@ -346,15 +364,18 @@ def _kkt_residuals(state, m, lam):
 
 
 def _evaluate(problem, x, m, stats, projector):
-    """``(x, f, g, H, c, J)`` at ``x`` (``f = inf`` and the rest None where the objective is not finite);
-    updates the multiplier projector to the new ``J``."""
+    """``(x, f, g, H, c, J)`` at ``x``, updating the multiplier projector to the new ``J``; ``f = inf`` and the
+    rest None where the objective, its gradient or the constraint Jacobian is not finite (such a point is
+    inadmissible: rejected like a point of infinite objective)."""
     f, g, H = problem.objective(x, 2)
     stats.n_function_evaluations += 1
     stats.n_hessian_evaluations += 1
-    if not np.isfinite(f):
+    if not np.isfinite(f) or not np.all(np.isfinite(g)):
         return x, np.inf, None, None, None, None
     if m:
         c, J = problem.constraints(x, 1)
+        if not np.all(np.isfinite(J.data)):
+            return x, np.inf, None, None, None, None
         projector.update(J)
     else:
         c, J = np.zeros(0), sp.csr_matrix((0, len(x)))
@@ -698,11 +719,14 @@ class _MultiplierProjector:
         d = max(float(JJt.diagonal().mean()), 1e-300)
         try:
             self.factor = self.spd.factorize(JJt + _MULTIPLIER_DAMPING * d * sp.identity(JJt.shape[0], format="csr"))
-        except NotPositiveDefiniteError:
-            # Only a non-finite J fails here (the damping makes the matrix SPD otherwise); the previous
-            # factor still gives sensible damped multipliers, and the line search rejects such points anyway.
-            if self.factor is None:
-                raise NRICError("kkt_newton: the constraint Jacobian is not finite at the start point x0") from None
+        except NotPositiveDefiniteError as exc:
+            # J is finite here (checked at the start point and in _evaluate), and the damping makes J J^T + eps I
+            # positive definite. Never keep the factor of an earlier Jacobian: J J^T overflowing is a numerical
+            # failure (it ends the solve at its best iterate), any other failure a broken invariant.
+            if not np.all(np.isfinite(JJt.data)):
+                raise
+            raise NRICInternalError(f"kkt_newton: the damped J J^T of a finite constraint Jacobian is not positive "
+                                    f"definite ({exc})") from exc
 
     def least_squares(self, J, g):
         """``argmin |J^T lam - g|`` of minimum norm."""
