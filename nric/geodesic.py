@@ -62,6 +62,9 @@ class InterpolationResult:
     history : list of dict
         One record per solver iteration: ``iteration``, ``f`` (objective), ``violation`` (max |G|),
         ``optimality`` (max |grad L|), ``time`` (seconds since the solve began); empty for ``"linear"``.
+    factorization_backend : str or None
+        The sparse factorisation backend the solve actually used (``"cvxopt"``, ``"superlu"``, ``"cholespy"``),
+        None where no solver ran (``"linear"``, nothing to solve).
     """
 
     vertices: np.ndarray
@@ -83,6 +86,12 @@ class InterpolationResult:
     step_energies_membrane: np.ndarray | None = None
     step_energies_bending: np.ndarray | None = None
     history: list = field(default_factory=list)
+    factorization_backend: str | None = None
+
+    def __post_init__(self):
+        if self.factorization_backend is None and self.solver_result is not None:
+            stats = getattr(self.solver_result, "stats", None)
+            self.factorization_backend = getattr(stats, "spd_backend", None)
 
     def report(self) -> dict:
         """Plain-JSON summary (the CLI's report file); a value that is not finite is written as ``null``
@@ -105,6 +114,7 @@ class InterpolationResult:
             "wall_time_s": {k: float(v) for k, v in self.wall_time_s.items()},
             "success": bool(self.success),
             "message": self.message,
+            "factorization_backend": self.factorization_backend,
             "settings": self.settings,
             "history": [{k: float(v) if k != "iteration" else int(v) for k, v in h.items()
                          if k in _HISTORY_KEYS} for h in self.history],
@@ -549,6 +559,10 @@ _REGION_WORTH = 0.5
 
 
 def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time=None, start_only=False):
+    """The solve of the NRIC path problem. A numerical failure mid-solve ends it inside the solver, at its best
+    iterate with the statistics and history so far; only one before the first iterate (the start's own
+    evaluation) gets here, and returns the start. Anything else (ZeroDivisionError, IndexError, an
+    NRICInternalError) is a bug and propagates."""
     from .optim.problem import NUMERICAL_ERRORS, failed_result
 
     try:
@@ -573,7 +587,12 @@ def _run_solver_unguarded(problem, x0, solver, tol, max_iter, spd_backend, callb
 
 
 def _reconstruct_path(Z, topo, A, B, force_lsq=False, integrable_tol=1e-8):
-    """Positions of every shape of an NRIC path, rigidly placed; ends are A and B exactly."""
+    """Positions of every shape of an NRIC path, rigidly placed; ends are A and B exactly.
+
+    Returns ``(frames, ok)``; ``ok`` is False where a least-squares reconstruction did not converge or gave
+    positions that are not finite. Such a shape is never written as NaN: the shape before it takes its place,
+    and a warning names every shape replaced so (the callers then report ``success=False``).
+    """
     from .integrability import Integrability
     from .reconstruct import reconstruct
 
@@ -583,6 +602,7 @@ def _reconstruct_path(Z, topo, A, B, force_lsq=False, integrable_tol=1e-8):
     ok = True
     integ = Integrability(topo)
     V_prev = A
+    replaced = []
     for k in range(1, K):  # loop over path steps
         zk = Z[k]
         viol = float(np.abs(integ.values(torch.from_numpy(np.ascontiguousarray(zk))).numpy()).max(initial=0.0))
@@ -593,8 +613,14 @@ def _reconstruct_path(Z, topo, A, B, force_lsq=False, integrable_tol=1e-8):
             ok = ok and bool(rec.success)
         V_k = np.asarray(rec.V, np.float64)
         if not np.all(np.isfinite(V_k)):
-            # Never write NaN: keep the previous shape (the message says the reconstruction failed).
+            # Never write NaN: keep the previous shape, and say so below.
             V_k, ok = V_prev.copy(), False
+            replaced.append(k)
         V_prev = V_k
         frames[k] = V_prev
+    if replaced:
+        shown = ", ".join(map(str, replaced[:10])) + (f" and {len(replaced) - 10} more" if len(replaced) > 10 else "")
+        warnings.warn(f"interpolate: the reconstruction of shape{'s' if len(replaced) > 1 else ''} {shown} (of 0 to {K}) "
+                      "gave positions that are not finite; each is replaced by the shape before it",
+                      ConvergenceWarning, stacklevel=3)
     return place_frames(frames, A, B, topo), ok
