@@ -20,8 +20,8 @@ import contextlib
 import importlib
 import logging
 import os
+import re
 import sys
-import warnings
 
 __all__ = [
     "COMMAND_MODULES",
@@ -117,7 +117,8 @@ def build_parser() -> ArgumentParser:
         prog=PROG,
         description="Shape interpolation of triangle meshes in nonlinear rotation-invariant coordinates "
                     "(edge lengths and dihedral angles).",
-        epilog="exit codes: 0 success, 1 a solver did not converge (result still written), 2 user error.\n"
+        epilog="exit codes: 0 success, 1 a solver did not converge (result still written), 2 user error, "
+               "3 internal error (a bug).\n"
                f"{THREADS_ENV}: torch threads for the computation (default 1).",
         parents=[LOGGING_FLAGS],
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -150,10 +151,17 @@ def configure_torch_threads() -> int:
 
 
 def is_user_error(exc: BaseException) -> bool:
-    """Whether ``exc`` is the user's mistake (reported in one line) rather than a bug (traceback)."""
+    """Whether ``exc`` is the user's mistake (exit code 2) rather than an internal failure (exit code 3).
+
+    The user's: :class:`UserError` (arguments, environment, a missing extra), ``OSError`` (the files named),
+    :class:`nric.errors.NRICError` (input the library refused: meshes, NRIC, parameters). Everything else is
+    internal, :class:`nric.errors.NRICInternalError` (an invariant a computation relies on broke) among it.
+    """
+    errors = sys.modules.get("nric.errors")  # not imported before a handler ran: then it cannot be one
+    if errors is not None and isinstance(exc, getattr(errors, "NRICInternalError", ())):
+        return False
     if isinstance(exc, (UserError, OSError)):
         return True
-    errors = sys.modules.get("nric.errors")  # not imported before a handler ran: then it cannot be one
     return errors is not None and isinstance(exc, errors.NRICError)
 
 
@@ -173,6 +181,8 @@ class _Formatter(logging.Formatter):
 
     def format(self, record):
         text = record.getMessage()
+        if record.name == "py.warnings" and not self.debug:
+            text = _warning_text(text)
         if record.levelno >= logging.WARNING:
             text = f"{record.levelname.lower()}: {text}"
         if self.debug:
@@ -182,25 +192,48 @@ class _Formatter(logging.Formatter):
         return f"{self.prog}: {text}"
 
 
+_WARNING_PREFIX = re.compile(r"^.*?:\d+: \w+: ")
+
+
+def _warning_text(formatted: str) -> str:
+    """The message of a warning as :func:`warnings.formatwarning` wrote it (``file:line: Category: message``
+    and the source line below): the message alone, for the one-line display (``-vv`` keeps it all)."""
+    first = formatted.split("\n", 1)[0]
+    match = _WARNING_PREFIX.match(first)
+    return first[match.end():] if match else first
+
+
 @contextlib.contextmanager
 def _logging_to_stderr(verbosity: int, prog: str):
-    """Send the ``nric`` loggers to this run's stderr for the duration of one command, then restore them."""
+    """Send the ``nric`` loggers and the warnings raised during one command to this run's stderr, then
+    restore what was there before.
+
+    Warnings (slivers, regimes, fallbacks) go through :func:`logging.captureWarnings` to the ``py.warnings``
+    logger, shown as one ``nric: warning: ...`` line each. The library itself never touches the warning
+    machinery: this is the command's own process.
+    """
     level = {-2: logging.ERROR, -1: logging.WARNING, 0: logging.INFO}.get(max(verbosity, -2), logging.DEBUG)
-    logger = logging.getLogger("nric")
+    # Whether warnings were captured already (an embedding program's choice, kept): logging has no public
+    # query for it.
+    capturing = getattr(logging, "_warnings_showwarning", None) is not None
     handler = logging.StreamHandler(sys.stderr)  # the stderr of this run (tests swap it per run)
     handler.setFormatter(_Formatter(prog, debug=level <= logging.DEBUG))
-    previous_level = logger.level
-    logger.addHandler(handler)
-    logger.setLevel(level)
-    previous_show = warnings.showwarning
-    # Warnings of the library (slivers, regimes) as one log line each, not Python's file:line display.
-    warnings.showwarning = lambda message, category, *_, **__: logging.getLogger("nric.cli").warning("%s", message)
+    loggers = [logging.getLogger("nric"), logging.getLogger("py.warnings")]
+    previous = [(lg.level, lg.propagate) for lg in loggers]
+    for lg in loggers:
+        lg.addHandler(handler)
+        lg.setLevel(level)
+    loggers[1].propagate = False  # shown once, by this handler
+    logging.captureWarnings(True)
     try:
         yield
     finally:
-        warnings.showwarning = previous_show
-        logger.removeHandler(handler)
-        logger.setLevel(previous_level)
+        if not capturing:  # leave warnings as found: captured only if they were before
+            logging.captureWarnings(False)
+        for lg, (lvl, prop) in zip(loggers, previous):
+            lg.removeHandler(handler)
+            lg.setLevel(lvl)
+            lg.propagate = prop
 
 
 def run(parser: argparse.ArgumentParser, argv=None) -> int:
