@@ -91,7 +91,8 @@ def available_spd_backends() -> list[str]:
     definite) attempt, which cholespy gives no way to switch off.
 
     A cvxopt that is installed but cannot be imported (a broken build, a missing shared library) is left out
-    with a :class:`RuntimeWarning` saying so: the solves then run on SuperLU, several times slower.
+    with a :class:`RuntimeWarning` saying so, once per process and reason: the solves then run on SuperLU,
+    several times slower.
     """
     out = []
     for name, module in (("cvxopt", "cvxopt.cholmod"), ("cholespy", "cholespy")):
@@ -99,13 +100,24 @@ def available_spd_backends() -> list[str]:
             __import__(module)
         except ImportError as exc:
             if name == "cvxopt" and _installed("cvxopt"):
-                warnings.warn(f"cvxopt is installed but its CHOLMOD cannot be imported ({type(exc).__name__}: "
-                              f"{exc}); sparse factorisations fall back to scipy's SuperLU (several times "
-                              "slower)", RuntimeWarning, stacklevel=3)
+                _announce(f"cvxopt is installed but its CHOLMOD cannot be imported ({type(exc).__name__}: {exc}); "
+                          "sparse factorisations fall back to scipy's SuperLU (several times slower)")
             continue
         out.append(name)
     out.insert(len(out) - ("cholespy" in out), "superlu")
     return out
+
+
+_ANNOUNCED: set = set()  # fallback messages already warned about (every solver object probes the backends)
+_ANNOUNCED_LOCK = threading.Lock()
+
+
+def _announce(message: str) -> None:
+    with _ANNOUNCED_LOCK:
+        if message in _ANNOUNCED:
+            return
+        _ANNOUNCED.add(message)
+    warnings.warn(message, RuntimeWarning, stacklevel=4)
 
 
 def _installed(package: str) -> bool:

@@ -220,12 +220,14 @@ def test_a_failed_reconstruction_is_announced_and_fails_the_result(plate, monkey
 def test_a_broken_cvxopt_is_announced_and_the_report_names_the_backend_used(plate, monkeypatch):
     A, B, F = plate
     monkeypatch.delenv("NRIC_SPD_BACKEND", raising=False)
+    monkeypatch.setattr(linalg, "_ANNOUNCED", set())  # announced once per process: start afresh
     if linalg._installed("cvxopt"):
         assert interpolate(A, B, F, 2).report()["factorization_backend"] == "cvxopt"
         # cvxopt is there but its CHOLMOD cannot be imported (as with a broken build)
         monkeypatch.setitem(sys.modules, "cvxopt.cholmod", None)
-        with pytest.warns(RuntimeWarning, match="cvxopt is installed but its CHOLMOD cannot be imported"):
+        with pytest.warns(RuntimeWarning, match="cvxopt is installed but its CHOLMOD cannot be imported") as caught:
             result = interpolate(A, B, F, 2)
+        assert sum("CHOLMOD cannot be imported" in str(w.message) for w in caught) == 1  # said once
     else:
         result = interpolate(A, B, F, 2)
     assert result.success, result.message

@@ -98,7 +98,10 @@ def kkt_newton(
     Returns
     -------
     SolverResult
-        On failure ``x`` is the best iterate seen (smallest KKT error), and ``message`` says why it stopped.
+        On failure ``x`` is the best iterate seen (smallest KKT error), and ``message`` says why it stopped; a
+        numerical error mid-solve (:data:`nric.optim.problem.NUMERICAL_ERRORS`) ends it so too, with the
+        statistics and history so far. Other exceptions of ``problem`` (``ZeroDivisionError``, ``IndexError``)
+        are bugs and propagate; :class:`nric.errors.NRICInternalError` says that an invariant of the solver broke.
     """
     x = np.array(x0, dtype=np.float64)
     stats = SolverStats()
