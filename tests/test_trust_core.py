@@ -119,6 +119,33 @@ def test_the_augmented_lagrangian_keeps_its_last_outer_iterate_on_a_numerical_er
     assert not np.array_equal(result.x, np.ones(5)) and result.constraint_violation == history[-1]["violation"]
 
 
+class NaNJacobianAt(SphereProjection):
+    """The sphere problem whose constraint Jacobian is NaN at the ``at``-th evaluation (values stay finite)."""
+
+    def __init__(self, at, **kwargs):
+        super().__init__(**kwargs)
+        self.at, self.calls = at, 0
+
+    def constraints(self, x, order=0):
+        out = super().constraints(x, order)
+        if order == 1:
+            self.calls += 1
+            if self.calls == self.at:
+                return out[0], sp.csr_matrix(np.full((1, self.n), np.nan))
+        return out
+
+
+def test_a_non_finite_jacobian_is_said_and_no_stale_multiplier_factor_is_used():
+    problem = NaNJacobianAt(3)
+    x0 = 1.3 * problem.a / np.linalg.norm(problem.a) + 0.1
+    result = kkt_newton(problem, x0, fallback=False, warn=False)
+    assert not result.success and "derivatives are not finite at the point accepted at iteration 1" in result.message
+    assert np.all(np.isfinite(result.x)) and len(result.stats.history) == 2
+    # With the fallback the augmented Lagrangian takes over from the best iterate and converges.
+    recovered = kkt_newton(NaNJacobianAt(3), x0, warn=False)
+    assert recovered.success and "derivatives are not finite" in recovered.message
+
+
 @pytest.mark.parametrize("error", [ZeroDivisionError("division by zero"), IndexError("index 7 is out of bounds")])
 def test_a_bug_in_the_objective_surfaces(error):
     with pytest.raises(type(error)):
