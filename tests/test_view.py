@@ -563,3 +563,45 @@ def test_a_window_needs_a_display_and_egl_has_none(monkeypatch, capsys):
     monkeypatch.setattr(view, "import_polyscope", lambda: fake)
     code = view.main([str(PLATE_A), "--screenshot", "x.png"])
     _one_line_error(code, capsys.readouterr().err, "could not start a renderer", "openGL3_egl")
+
+
+# --------------------------------------------------------------------------- README
+def _flags(parser):
+    return sorted({s for action in parser._actions for s in action.option_strings})
+
+
+def _mentioned(flag, text):
+    import re
+
+    return re.search(rf"(?<![\w-]){re.escape(flag)}(?![\w-])", text) is not None
+
+
+def test_readme_documents_the_viewer_and_its_pictures():
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    view_parser = view.build_parser()
+    assert "--range" in _flags(view_parser) and "--frames-shown" in _flags(view_parser)
+    missing = [f for f in _flags(view_parser) if not _mentioned(f, readme)]
+    assert not missing, f"flags of nric view missing from README.md: {missing}"
+    from nric_cli import main as cli
+
+    subparsers = next(a for a in cli.build_parser()._actions if a.choices and "plot" in a.choices)
+    missing = [f for f in _flags(subparsers.choices["plot"]) if not _mentioned(f, readme)]
+    assert not missing, f"flags of nric plot missing from README.md: {missing}"
+    for quantity in QUANTITIES:
+        assert f"`{quantity}`" in readme, quantity  # the quantities table
+    pictures = sorted((REPO / "docs" / "images").glob("*.png"))
+    assert pictures
+    for picture in pictures:  # every picture shown, and the command that regenerates it listed
+        assert f"](docs/images/{picture.name})" in readme, picture.name
+        assert f"docs/images/{picture.name}" in readme.split("### Pictures in this README")[1], picture.name
+        assert picture.stat().st_size < 300_000, picture.name
+    assert "python docs/images/make_images.py" in readme
+    # the quick start's viewer line installs the extra polyscope comes with
+    quick = readme.split("## Quick start")[1].split("\n## ")[0]
+    viewer_lines = [line for line in quick.splitlines() if "nric-view --frames" in line]
+    assert viewer_lines and all('".[viz]"' in line for line in viewer_lines), viewer_lines
+    # STL is read with its coincident corners merged (nric.io._read_stl), which README must not deny
+    import re
+
+    assert not re.search(r"\.stl`[^.]*read without merging", readme)
+    assert "coincident corners are merged" in readme
