@@ -4,7 +4,9 @@
 paints a quantity of :mod:`nric_cli.quantities` with one colour range for all frames and sequences, fits one
 camera to every frame (:func:`nric_cli.render.fit_camera`) and renders pictures: one frame with the colour bar
 beside it (:meth:`Viewer.picture`) or a strip of frames, one row per sequence (:meth:`Viewer.filmstrip`).
-Labels and the colour bar are polyscope's own ImGui drawing, captured with the picture.
+Labels and the colour bar are polyscope's own ImGui drawing, captured with the picture; under the colour bar a
+legend (:attr:`Viewer.legend`) says which bending weight the energies use and how the colour range was chosen
+(the 1st to 99th percentile of all frames, or ``--range``), which polyscope's bar title has no room for.
 
 polyscope is imported on first use (:func:`import_polyscope`); without it an ImportError names the ``viz``
 extra.

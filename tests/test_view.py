@@ -428,6 +428,8 @@ def test_filmstrip_frames_are_evenly_spaced():
 
 
 # --------------------------------------------------------------------------- pictures and the command
+# The mock backend renders nothing (its pictures are blank): these tests check the command's plumbing (files,
+# sizes, atomic writes); what is in the pictures is checked with real renders in test_view_egl.py.
 def test_screenshot_of_several_meshes(tmp_path):
     out = tmp_path / "shots" / "pair.png"
     meshes = [str(PLATE_A), str(REPO / "data" / "bar" / "bar_twisted.ply")]
