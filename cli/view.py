@@ -37,7 +37,7 @@ DEFAULT_FRAMES_SHOWN = 5
 # The formats nric interpolate writes (--format ply|obj) and OFF; not STL, whose reader merges corners by
 # position (correspondence is not guaranteed), and nothing else that may lie beside the frames (pictures).
 FRAME_SUFFIXES = ("ply", "obj", "off")
-_FRAME_NAME = re.compile(r"frame_(\d+)\.(ply|obj|off)")
+_FRAME_NAME = re.compile(rf"frame_(\d+)\.({'|'.join(FRAME_SUFFIXES)})")
 _SIZE = re.compile(r"(\d+)x(\d+)")
 
 
@@ -61,7 +61,7 @@ def frame_paths(folder) -> list:
         raise FileNotFoundError(errno.ENOENT, "no frame_NNN.ply (.obj, .off) files in this folder", str(folder))
     for (k, p), (k_next, q) in itertools.pairwise(numbered):
         if k == k_next:
-            raise UserError(f"--frames {folder}: frame {k} is there twice ({p.name} and {q.name}); "
+            raise UserError(f"{folder}: frame {k} is there twice ({p.name} and {q.name}); "
                             f"keep one format per folder")
     return [p for _, p in numbered]
 
@@ -208,16 +208,17 @@ def _energy_of(args, meshes) -> tuple:
 
     from nric.topology import Topology
 
+    folders = [p for p in (args.frames, args.compare) if p is not None]
+    if args.quantity not in ("membrane", "bending"):  # no energy painted: nothing to resolve or say
+        return _energy(args, folders)
     _, V, F = meshes[0]
     frames = np.asarray(V)
     frames = frames if frames.ndim == 3 else frames[None]  # a still mesh: one frame, no steps
     edges = Topology.from_faces(F, frames.shape[1]).edges
-    energy, source = _energy(args, [p for p in (args.frames, args.compare) if p is not None], (frames, edges))
-    if args.quantity in ("membrane", "bending"):
-        where = {"default": "nric interpolate's default for the first and last frame, nric.regime"}.get(source,
-                                                                                                       source)
-        log.info("%s energy with bending weight %.6g (%s), mu %g, lambda %g", args.quantity,
-                 energy["bending_weight"], where, energy["mu"], energy["lam"])
+    energy, source = _energy(args, folders, (frames, edges))
+    where = {"default": "nric interpolate's default for the first and last frame, nric.regime"}.get(source, source)
+    log.info("%s energy with bending weight %.6g (%s), mu %g, lambda %g", args.quantity, energy["bending_weight"],
+             where, energy["mu"], energy["lam"])
     return energy, source
 
 
