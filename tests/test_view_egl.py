@@ -193,3 +193,45 @@ def test_a_few_outlier_faces_leave_the_rest_in_colour(egl, tmp_path):
     # end (measured: 41).
     assert green_spread(robust) > 100 and green_spread(squeezed) < 0.5 * green_spread(robust), \
         (green_spread(robust), green_spread(squeezed))
+
+
+# --------------------------------------------------------------------------- CI installs EGL where it can
+def _ci_egl_block() -> str:
+    """The lines of .ci/run that install EGL: from ``egl_packages=`` to the end of the block that calls it."""
+    lines = (REPO / ".ci" / "run").read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("egl_packages="))
+    end = next(i for i in range(start, len(lines)) if lines[i] == "fi")
+    return "\n".join(lines[start:end + 1])
+
+
+@pytest.mark.parametrize("apt_status", [0, 100])
+def test_ci_installs_egl_where_it_can_and_never_fails_for_it(tmp_path, apt_status):
+    import shutil
+
+    if shutil.which("bash") is None:
+        pytest.skip("needs bash")
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    log = tmp_path / "apt.log"
+    scripts = {
+        "uname": "echo Linux",
+        "id": "echo 0",  # as root, as CI runs
+        "dpkg-query": "exit 1",  # nothing installed
+        "apt-get": f'echo "$@" >> {log}; exit {apt_status}',
+    }
+    for name, body in scripts.items():
+        (fake / name).write_text(f"#!/bin/sh\n{body}\n")
+        (fake / name).chmod(0o755)
+    env = {**os.environ, "PATH": f"{fake}{os.pathsep}{os.environ['PATH']}"}
+    script = f"set -euo pipefail\n{_ci_egl_block()}\necho reached the tests"
+    proc = subprocess.run(["bash", "-c", script], capture_output=True, text=True, env=env, timeout=60, check=False)
+    assert proc.returncode == 0 and "reached the tests" in proc.stdout, proc.stderr  # never fatal
+    calls = log.read_text().splitlines()
+    assert calls[0] == "update -qq"
+    if apt_status == 0:
+        assert calls[1:] == ["install -y -qq --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri"]
+        assert "ci: EGL for the picture tests: installed libegl1 libegl-mesa0 libgl1-mesa-dri" in proc.stdout
+    else:  # a failed update stops there
+        assert calls[1:] == []
+        assert "apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri failed" in proc.stderr
+        assert "tests/test_view_egl.py will skip" in proc.stderr
