@@ -619,8 +619,10 @@ def _reconstruct_path(Z, topo, A, B, force_lsq=False, integrable_tol=1e-8):
         V_prev = V_k
         frames[k] = V_prev
     if replaced:
+        # Not a ConvergenceWarning: the CLI folds those into its closing "did not converge" line, and a frame that
+        # is a copy of its neighbour must be said on its own.
         shown = ", ".join(map(str, replaced[:10])) + (f" and {len(replaced) - 10} more" if len(replaced) > 10 else "")
-        warnings.warn(f"interpolate: the reconstruction of shape{'s' if len(replaced) > 1 else ''} {shown} (of 0 to {K}) "
-                      "gave positions that are not finite; each is replaced by the shape before it",
-                      ConvergenceWarning, stacklevel=3)
+        warnings.warn(f"interpolate: the reconstruction of shape{'s' if len(replaced) > 1 else ''} {shown} (of 0 "
+                      f"to {K}) gave positions that are not finite; each is replaced by the shape before it",
+                      RuntimeWarning, stacklevel=3)
     return place_frames(frames, A, B, topo), ok

@@ -234,7 +234,7 @@ def test_a_failed_reconstruction_is_announced_and_fails_the_result(plate, monkey
 
     monkeypatch.setattr(nric.reconstruct, "reconstruct", reconstruct)
     A, B, F = plate
-    with pytest.warns(ConvergenceWarning) as caught:
+    with pytest.warns(RuntimeWarning) as caught:
         result = interpolate(A, B, F, 3)
     messages = [str(w.message) for w in caught]
     assert any("shape 2 (of 0 to 3) gave positions that are not finite; each is replaced by the shape before it" in m
@@ -242,6 +242,26 @@ def test_a_failed_reconstruction_is_announced_and_fails_the_result(plate, monkey
     assert not result.success and np.all(np.isfinite(result.vertices))
     assert "could not be reconstructed" in result.message
     assert result.report()["success"] is False
+
+
+def test_the_cli_says_a_shape_was_replaced(tmp_path, capsys, monkeypatch):
+    """The CLI folds ConvergenceWarnings into its closing line; a replaced shape gets a line of its own."""
+    import nric.reconstruct
+    from test_cli import PLATE_A, PLATE_B, run
+
+    original = nric.reconstruct.reconstruct
+    calls = []
+
+    def reconstruct(z, topo, method="frames", **kwargs):
+        result = original(z, topo, method, **kwargs)
+        calls.append(method)
+        return dataclasses.replace(result, V=np.full_like(result.V, np.nan)) if len(calls) == 1 else result
+
+    monkeypatch.setattr(nric.reconstruct, "reconstruct", reconstruct)
+    code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "-K", 3, "--out", tmp_path / "o", "--no-progress")
+    assert code == 1
+    assert any(line.startswith("nric: warning: ") and "shape 1 (of 0 to 3)" in line and "replaced" in line
+               for line in err.splitlines()), err
 
 
 def test_a_broken_cvxopt_is_announced_and_the_report_names_the_backend_used(plate, monkeypatch):
