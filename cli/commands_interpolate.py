@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import re
 import shutil
 import sys
 import tempfile
@@ -117,20 +116,19 @@ class _Progress:
             sys.stderr.flush()
 
 
-FRAME_NAME = re.compile(r"frame_(\d+)\.(ply|obj)")
-
-
 def start_frame_files(folder: Path, n_steps: int) -> list[Path]:
     """The K + 1 frames of an earlier run in ``folder``, in path order.
 
-    The run's ``report.json`` lists its frames; without one, only names ``frame_<number>.ply|obj`` count (a
+    The run's ``report.json`` lists its frames; without one, only names ``frame_<number>.ply|obj|off`` count (a
     screenshot ``frame_preview.png`` or a plot beside the frames is not a frame), ordered by their number.
     """
+    from .reports import FRAME_NAME, frame_paths
+
     folder = Path(folder)
     if not folder.is_dir():
         raise UserError(f"--start-from {folder}: expected the folder of an earlier run, found "
                         f"{'a file' if folder.exists() else 'nothing'}")
-    names = None
+    paths = None
     report = folder / "report.json"
     if report.is_file():
         try:
@@ -138,14 +136,16 @@ def start_frame_files(folder: Path, n_steps: int) -> list[Path]:
         except (OSError, ValueError, AttributeError) as exc:
             raise UserError(f"--start-from {folder}: cannot read {report}: {exc}") from exc
         if isinstance(listed, list) and all(isinstance(n, str) and FRAME_NAME.fullmatch(n) for n in listed):
-            names = listed
-    if names is None:
-        matches = [(m, p.name) for p in folder.iterdir() if (m := FRAME_NAME.fullmatch(p.name))]
-        names = [name for m, name in sorted(matches, key=lambda item: int(item[0].group(1)))]
-    if len(names) != n_steps + 1:
+            paths = [folder / name for name in listed]
+    if paths is None:
+        try:
+            paths = frame_paths(folder)
+        except FileNotFoundError:
+            paths = []
+    if len(paths) != n_steps + 1:
         raise UserError(f"--start-from {folder}: expected {n_steps + 1} frames (one per shape of -K {n_steps}), "
-                        f"found {len(names)} ({'listed in report.json' if report.is_file() else 'frame_N.ply/.obj'})")
-    return [folder / name for name in names]
+                        f"found {len(paths)} ({'listed in report.json' if report.is_file() else 'frame_N.ply/.obj'})")
+    return paths
 
 
 def replace_folder(new: Path, out: Path) -> None:

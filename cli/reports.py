@@ -1,4 +1,4 @@
-"""Reading the ``report.json`` that ``nric interpolate`` writes (for ``nric plot`` and the viewer).
+"""Reading what ``nric interpolate`` writes: its ``report.json`` (for ``nric plot`` and the viewer) and its frames.
 
 Reports are read by key, never by position, and keys may be missing (older reports, other methods): callers
 ask for what they need through :func:`require` and get a one-line error naming the file and the key.
@@ -6,15 +6,46 @@ ask for what they need through :func:`require` and get a one-line error naming t
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
+import re
 from pathlib import Path
 
 from .main import UserError
 
-__all__ = ["energy_settings", "read_report", "require"]
+__all__ = ["FRAME_NAME", "energy_settings", "frame_paths", "read_report", "require"]
 
 REPORT_HINT = "a report.json written by 'nric interpolate'"
+# The formats nric interpolate writes (--format ply|obj) and OFF; not STL, whose reader merges corners by
+# position (correspondence is not guaranteed), and nothing else that may lie beside the frames (pictures).
+FRAME_SUFFIXES = ("ply", "obj", "off")
+FRAME_NAME = re.compile(rf"frame_(\d+)\.({'|'.join(FRAME_SUFFIXES)})")
+
+
+def frame_paths(folder) -> list:
+    """``folder/frame_NNN.ply`` (or ``.obj``, ``.off``) sorted by frame number.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such folder, or no frame files in it.
+    UserError
+        Two files of one frame number (``frame_003.ply`` and ``frame_003.obj``).
+    """
+    import errno
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(errno.ENOENT, "frames folder not found", str(folder))
+    numbered = sorted((int(m.group(1)), p) for p in folder.iterdir() if (m := FRAME_NAME.fullmatch(p.name)))
+    if not numbered:
+        raise FileNotFoundError(errno.ENOENT, "no frame_NNN.ply (.obj, .off) files in this folder", str(folder))
+    for (k, p), (k_next, q) in itertools.pairwise(numbered):
+        if k == k_next:
+            raise UserError(f"{folder}: frame {k} is there twice ({p.name} and {q.name}); "
+                            f"keep one format per folder")
+    return [p for _, p in numbered]
 
 
 def read_report(path) -> dict:

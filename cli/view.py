@@ -19,7 +19,6 @@ scene itself is :class:`nric_cli.viewer.Viewer`. Outputs are written atomically 
 from __future__ import annotations
 
 import argparse
-import itertools
 import logging
 import math
 import re
@@ -27,6 +26,7 @@ from pathlib import Path
 
 from .main import LOGGING_FLAGS, ArgumentParser, UserError, add_command, configure_torch_threads, run
 from .render import BACKENDS
+from .reports import frame_paths
 from .viewer import QUANTITY_CHOICES, SCREENSHOT_SIZE, TILE_SIZE, Viewer, edge_permutation, import_polyscope
 
 __all__ = ["QUANTITY_CHOICES", "Viewer", "edge_permutation", "frame_paths", "import_polyscope", "main"]
@@ -34,36 +34,7 @@ __all__ = ["QUANTITY_CHOICES", "Viewer", "edge_permutation", "frame_paths", "imp
 log = logging.getLogger("nric.cli")
 
 DEFAULT_FRAMES_SHOWN = 5
-# The formats nric interpolate writes (--format ply|obj) and OFF; not STL, whose reader merges corners by
-# position (correspondence is not guaranteed), and nothing else that may lie beside the frames (pictures).
-FRAME_SUFFIXES = ("ply", "obj", "off")
-_FRAME_NAME = re.compile(rf"frame_(\d+)\.({'|'.join(FRAME_SUFFIXES)})")
 _SIZE = re.compile(r"(\d+)x(\d+)")
-
-
-def frame_paths(folder) -> list:
-    """``folder/frame_NNN.ply`` (or ``.obj``, ``.off``) sorted by frame number.
-
-    Raises
-    ------
-    FileNotFoundError
-        No such folder, or no frame files in it.
-    UserError
-        Two files of one frame number (``frame_003.ply`` and ``frame_003.obj``).
-    """
-    import errno
-
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise FileNotFoundError(errno.ENOENT, "frames folder not found", str(folder))
-    numbered = sorted((int(m.group(1)), p) for p in folder.iterdir() if (m := _FRAME_NAME.fullmatch(p.name)))
-    if not numbered:
-        raise FileNotFoundError(errno.ENOENT, "no frame_NNN.ply (.obj, .off) files in this folder", str(folder))
-    for (k, p), (k_next, q) in itertools.pairwise(numbered):
-        if k == k_next:
-            raise UserError(f"{folder}: frame {k} is there twice ({p.name} and {q.name}); "
-                            f"keep one format per folder")
-    return [p for _, p in numbered]
 
 
 # --------------------------------------------------------------------------- command line
