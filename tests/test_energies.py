@@ -471,6 +471,33 @@ def test_inadmissible_reference_face_named():
         QuadraticEnergy(topo, weights_from=z_ref)
 
 
+def test_degenerate_reference_threshold_follows_the_dtype():
+    """A float32 face this thin (area / longest^2 = 8.6e-5: its area is rounding noise of its float32 lengths)
+    is refused; the same lengths in float64 are a valid face (the float64 threshold stays 1e-12)."""
+    from nric.energies.shell import DEGENERATE_AREA_RATIO, degenerate_area_ratio
+
+    assert degenerate_area_ratio(torch.float64) == DEGENERATE_AREA_RATIO == 1e-12
+    assert degenerate_area_ratio(torch.float32) == pytest.approx(1e-12 * 2.0 ** -23 / 2.0 ** -52, rel=1e-12)
+    topo = Topology.from_faces(np.array([[0, 1, 2]]))
+    # Lengths 1, 0.5 and 0.5 + one float32 ulp (exact in both dtypes): b + c - a is one ulp of 0.5.
+    lengths = [1.0, 0.5, float(np.nextafter(np.float32(0.5), np.float32(1.0)))]
+    energy = ShellEnergy(topo)
+    for dtype in (torch.float32, torch.float64):
+        z_ref = torch.tensor(lengths + [0.0, 0.0, 0.0], dtype=dtype)
+        area = float(sorted_heron_area(*z_ref[:3])[0])
+        assert 1e-12 < area < 1e-4  # above the old threshold, below the float32 one
+        if dtype == torch.float32:
+            with pytest.raises(InadmissibleNRICError, match=r"reference face 0 .*near-zero area .*\(float32\)"):
+                energy.value(z_ref, z_ref)
+            assert float(energy.value(z_ref, z_ref, check=False)) == float("inf")
+        else:
+            assert float(energy.value(z_ref, z_ref)) == 0.0
+    V, F = shapes.grid(3, 3)  # an ordinary float32 mesh still passes
+    grid = Topology.from_faces(F)
+    z = torch.tensor(to_nric(shapes.roll(V, 0.2), grid), dtype=torch.float32)
+    assert torch.isfinite(ShellEnergy(grid).value(z, 1.01 * z))
+
+
 def test_inadmissible_lengths_and_angles_named():
     topo, z_ref, z_def = _mesh_pair("octahedron")
     n = topo.n_edges

@@ -169,3 +169,29 @@ def test_bad_arguments():
         decoder(torch.zeros(5, dtype=torch.float64))
     with pytest.raises(TypeError, match="z: expected a floating-point tensor"):
         decoder(np.zeros(32))
+
+
+def test_auto_tolerance_follows_the_dtype(monkeypatch):
+    """Integrable float32 NRIC (a mesh's, rounded) take frames under "auto"; float64 keeps 1e-8."""
+    from nric.integrability import Integrability
+    from nric.nn.decoder import INTEGRABLE_TOL, integrable_tolerance
+
+    assert integrable_tolerance(torch.float64) == INTEGRABLE_TOL == 1e-8
+    V, F = procedural_meshes()["rolled_grid"]
+    Vt = torch.from_numpy(V)
+    z32 = NRICMap(F)(Vt.float())
+    residual = float(Integrability(Topology.from_faces(F)).values(z32).abs().max())
+    assert residual > INTEGRABLE_TOL  # float32 rounding alone is above the float64 tolerance
+    assert residual <= 1e-2 * integrable_tolerance(torch.float32)  # and far below the float32 one
+    noisy32 = _noisy_nric(V, F, 0.01).float()
+    decoder = NRICDecoder(F, reference=V, method="auto")
+    solved = []
+    original = NRICDecoder._least_squares_one
+    monkeypatch.setattr(NRICDecoder, "_least_squares_one", lambda self, z: solved.append(z) or original(self, z))
+    out = decoder(torch.stack([z32, noisy32]))
+    assert len(solved) == 1 and torch.equal(solved[0], noisy32)  # only the non-integrable item is solved
+    assert out.dtype == torch.float32
+    assert torch.equal(out[0], decoder.frames(z32))
+    assert (out[0].double() - Vt).abs().max() <= 1e-5 * bbox_diagonal(V)
+    with pytest.raises(ValueError, match="integrable_tol: expected a finite number >= 0 or None"):
+        NRICDecoder(F, reference=V, method="auto", integrable_tol=-1.0)

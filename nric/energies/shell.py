@@ -25,9 +25,10 @@ bincount-fast).
 Inadmissible input
 ------------------
 A reference face is inadmissible if a length is not positive and finite or its area is (near) zero
-(``area <= DEGENERATE_AREA_RATIO * longest_side**2``); a deformed face if a length is not positive and
-finite or it violates the strict triangle inequality (zero or NaN area); an angle the energy reads
-(interior edges, when bending is on) if it is not finite. With ``check=True`` (the default) such input
+(``area <= degenerate_area_ratio(dtype) * longest_side**2``: 1e-12 in float64, scaled with the machine
+epsilon in other dtypes, about 5.4e-4 in float32); a deformed face if a length is not positive and finite or
+it violates the strict triangle inequality (zero or NaN area); an angle the energy reads (interior edges, when
+bending is on) if it is not finite. With ``check=True`` (the default) such input
 raises :class:`~nric.errors.InadmissibleNRICError` naming the first offending face or edge. With
 ``check=False`` (what line searches use) the energy of every inadmissible batch entry is ``+inf``, never
 NaN, and its gradients and Hessian values are NaN: they do not exist there, and the ``+inf`` value says so.
@@ -52,6 +53,7 @@ from .membrane import membrane_face_terms
 __all__ = [
     "HESSIAN_BLOCKS",
     "DEGENERATE_AREA_RATIO",
+    "degenerate_area_ratio",
     "EnergyDerivatives",
     "NRICEnergy",
     "ShellEnergy",
@@ -62,9 +64,20 @@ __all__ = [
 #: d2W/dz_def2.
 HESSIAN_BLOCKS = ("ref_ref", "ref_def", "def_def")
 
-#: A reference face with ``area <= DEGENERATE_AREA_RATIO * longest_side**2`` is (near) degenerate: its
-#: weights ``1/A`` would be meaningless.
+#: A float64 reference face with ``area <= DEGENERATE_AREA_RATIO * longest_side**2`` is (near) degenerate:
+#: its weights ``1/A`` would be meaningless. Other dtypes use :func:`degenerate_area_ratio`.
 DEGENERATE_AREA_RATIO = 1e-12
+
+
+def degenerate_area_ratio(dtype: torch.dtype) -> float:
+    """The degenerate-area threshold of :data:`DEGENERATE_AREA_RATIO` for lengths of ``dtype``.
+
+    The float64 value scaled with the machine epsilon (float32: about 5.4e-4). A fixed 1e-12 lies below
+    float32 rounding: the area of a face that thin is rounding noise of its (rounded) lengths, since the
+    triangle-inequality margin ``b + c - a`` it rests on is about ``8 (area / a^2)^2 a``, which is below one
+    float32 ulp of ``a`` for every ratio under about 1.2e-4. Scaling with eps keeps float64 unchanged.
+    """
+    return DEGENERATE_AREA_RATIO * torch.finfo(dtype).eps / torch.finfo(torch.float64).eps
 
 
 @dataclass
@@ -120,7 +133,7 @@ def face_inadmissible(area, longest, shortest, reference: bool) -> torch.Tensor:
     reference : bool
         Undeformed faces must not be (near) degenerate; deformed faces only need a positive area.
     """
-    threshold = DEGENERATE_AREA_RATIO * longest * longest if reference else 0.0
+    threshold = degenerate_area_ratio(longest.dtype) * longest * longest if reference else 0.0
     ok = (shortest > 0) & (longest < math.inf) & (area > threshold)
     return ~ok
 
@@ -129,14 +142,16 @@ def _fmt(values) -> str:
     return "[" + ", ".join(f"{float(v):.6g}" for v in values) + "]"
 
 
-def _face_message(name: str, f: int, topo: Topology, lengths: list, area: float, reference: bool) -> str:
+def _face_message(name: str, f: int, topo: Topology, lengths: list, area: float, reference: bool,
+                  dtype: torch.dtype = torch.float64) -> str:
     where = f"face {f} (vertices {topo.faces[f].tolist()}, edges {topo.face_edges[f].tolist()})"
     if not all(math.isfinite(x) and x > 0 for x in lengths):
         return f"{name}: {where} has lengths {_fmt(lengths)}, expected positive finite lengths"
     if reference:
+        ratio, dtype_name = degenerate_area_ratio(dtype), str(dtype).replace("torch.", "")
         return (
             f"{name}: reference {where} has near-zero area {area:.3g} with lengths {_fmt(lengths)}, expected "
-            f"area > {DEGENERATE_AREA_RATIO:g} * longest_side^2 = {DEGENERATE_AREA_RATIO * max(lengths) ** 2:.3g}"
+            f"area > {ratio:.3g} * longest_side^2 = {ratio * max(lengths) ** 2:.3g} ({dtype_name})"
         )
     return (
         f"{name}: deformed {where} violates the triangle inequality: lengths {_fmt(lengths)} (area {area:.3g}), "
@@ -314,7 +329,8 @@ class NRICEnergy:
             label = f"{name}{batch}"
             if kind == "face":
                 x, area, reference = extra
-                return _face_message(label, k, self.topo, x[b, k].tolist(), float(area[b, k]), reference) + count
+                return _face_message(label, k, self.topo, x[b, k].tolist(), float(area[b, k]), reference,
+                                     area.dtype) + count
             e = int(self._hinge_tables()[0][k, 0])
             angle = float((zr if name == "z_ref" else zd)[b, n + e])
             return (

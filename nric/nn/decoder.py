@@ -22,7 +22,9 @@ Two methods share one rigid placement, so they agree exactly on integrable input
     backward). For integrable ``z`` the minimum is ``Phi = 0`` and ``X*`` is the mesh itself.
 ``"auto"``
     ``"frames"`` for the batch items whose integrability residual ``max |G(z)|`` is at most ``integrable_tol``,
-    ``"least_squares"`` for the others (the test reads the residual on the host).
+    ``"least_squares"`` for the others (the test reads the residual on the host). The default tolerance follows
+    the dtype of ``z`` (:func:`integrable_tolerance`: 1e-8 in float64, about 2.3e-4 in float32), so that the
+    rounding of integrable float32 input does not send it to the least squares.
 
 Placement
 ---------
@@ -70,9 +72,25 @@ from ..topology import Topology
 from ..topology import as_topology as _as_topology
 from .implicit import StationaryProblem, stationary_point
 
-__all__ = ["NRICDecoder", "METHODS"]
+__all__ = ["NRICDecoder", "METHODS", "INTEGRABLE_TOL", "integrable_tolerance"]
 
 METHODS = ("least_squares", "frames", "auto")
+
+#: ``"auto"``: the largest ``max |G(z)|`` of float64 input decoded by frames (other dtypes: see
+#: :func:`integrable_tolerance`).
+INTEGRABLE_TOL = 1e-8
+
+
+def integrable_tolerance(dtype: torch.dtype) -> float:
+    """:data:`INTEGRABLE_TOL` for NRIC of ``dtype``: scaled with the square root of the machine epsilon.
+
+    1e-8 is about the square root of float64's epsilon (half the digits: frames integration of such ``z`` is
+    accurate to about that much). The same rule in float32 gives about 2.3e-4, well above the residual of
+    rounded integrable float32 NRIC (a few ulps of the angles per vertex ring, about 1e-6) and well below that
+    of NRIC that are not a mesh's. A fixed 1e-8 is below float32 rounding: every float32 input would go to the
+    least squares. float64 keeps exactly 1e-8.
+    """
+    return INTEGRABLE_TOL * math.sqrt(torch.finfo(dtype).eps / torch.finfo(torch.float64).eps)
 
 
 def _wrap(angle):
@@ -215,8 +233,9 @@ class NRICDecoder(nn.Module):
         Weight (> 0) of the squared angle residuals in the least squares (NRIC.md §4.2; default 1e-3).
     seed_face : int or sequence of int, optional
         Seed face per component (default: the lowest-index face of each component).
-    integrable_tol : float
-        ``"auto"``: largest ``max |G(z)|`` decoded by frames.
+    integrable_tol : float, optional
+        ``"auto"``: largest ``max |G(z)|`` decoded by frames. Default: :func:`integrable_tolerance` of the
+        input's dtype (1e-8 for float64, about 2.3e-4 for float32).
     max_iter : int
         Gauss-Newton iterations of the least squares.
     check : bool
@@ -231,7 +250,7 @@ class NRICDecoder(nn.Module):
     """
 
     def __init__(self, F, reference=None, *, method: str = "least_squares", bending_weight: float = 1e-3,
-                 seed_face=None, integrable_tol: float = 1e-8, max_iter: int = 100, check: bool = False,
+                 seed_face=None, integrable_tol: float | None = None, max_iter: int = 100, check: bool = False,
                  spd_backend: str = "auto"):
         super().__init__()
         if method not in METHODS:
@@ -246,7 +265,10 @@ class NRICDecoder(nn.Module):
                              f"surface, so the least squares needs the angles), got {bending_weight!r}")
         self.method = method
         self.bending_weight = float(bending_weight)
-        self.integrable_tol = float(integrable_tol)
+        if integrable_tol is not None and not (integrable_tol >= 0 and math.isfinite(integrable_tol)):
+            raise ValueError(f"integrable_tol: expected a finite number >= 0 or None (the dtype's default), got "
+                             f"{integrable_tol!r}")
+        self.integrable_tol = None if integrable_tol is None else float(integrable_tol)
         self.max_iter = int(max_iter)
         self.check = bool(check)
         self.spd_backend = spd_backend
@@ -325,7 +347,8 @@ class NRICDecoder(nn.Module):
             return self.least_squares(z)
         with torch.no_grad():
             G = _integrability_operator(self.topo).values(z.detach())
-            integrable = (G.abs().amax(-1) if G.shape[-1] else G.new_zeros(G.shape[:-1])) <= self.integrable_tol
+            tol = integrable_tolerance(z.dtype) if self.integrable_tol is None else self.integrable_tol
+            integrable = (G.abs().amax(-1) if G.shape[-1] else G.new_zeros(G.shape[:-1])) <= tol
         flat = z.reshape(-1, z.shape[-1])
         mask = integrable.reshape(-1).cpu()
         pieces = [None] * flat.shape[0]
