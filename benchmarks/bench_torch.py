@@ -79,7 +79,7 @@ def workloads(V, F, batch, device, dtype):
     with torch.no_grad():
         Z = nmap(Vb)
         z_ref = nmap(torch.tensor(V, dtype=dtype, device=device))
-    energy, checked = ShellEnergyModule(topo, check=False), ShellEnergyModule(topo)
+    energy, checked = ShellEnergyModule(topo, check=False, reference=V), ShellEnergyModule(topo, reference=V)
     integ = IntegrabilityModule(topo)
     frames = NRICDecoder(topo, reference=V, method="frames").to(device=device, dtype=dtype)
     jobs = {

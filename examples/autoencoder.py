@@ -137,7 +137,7 @@ def main(steps: int = 1500, resolution: int = 10, n_per_branch: int = 12, n_step
     with torch.no_grad():
         X_latent = decoder(Z_latent).numpy()
         X_geodesic = decoder(Z_geodesic).numpy()
-    energy = ShellEnergyModule(topo)
+    energy = ShellEnergyModule(topo, reference=(A, B))  # the weight geodesic_path(A, B) resolves
 
     def path_energy(X):
         Zx = nmap(torch.from_numpy(X))

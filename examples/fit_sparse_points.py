@@ -8,8 +8,9 @@ admissible by construction); the loss is
 
 the shell energy ``W`` (membrane + bending, :class:`nric.nn.ShellEnergyModule`) keeping the rest of the sheet
 elastic and the integrability residual ``G`` keeping ``z`` the NRIC of a mesh. ``X`` is integrated from ``z``
-along the dual tree with the seed face held in place, so the target is first moved rigidly to put its seed face
-where the sheet's is (NRIC know shapes only up to a rigid motion).
+along the dual tree and moved by the shape's learnable rigid placement (NRIC know shapes only up to a rigid
+motion); the target is first moved rigidly to put its seed face where the sheet's is, so that the fit starts
+from a placement that matches it.
 
 Run ``python examples/fit_sparse_points.py [--steps N] [--out DIR]``; it prints the marker error, the error of
 all vertices (the markers fix only 12 of 121) and the integrability residual, and with ``--out`` writes the
@@ -53,7 +54,7 @@ def main(steps: int = 400, resolution: int = 10, n_markers: int = 12, alpha: flo
     markers = np.sort(rng.choice(len(V), size=n_markers, replace=False))
     target_t = torch.from_numpy(target)
     z_flat = shape.z.detach().clone()
-    energy = ShellEnergyModule(F)
+    energy = ShellEnergyModule(F, reference=V)  # default weight for this sheet's size
     opt = torch.optim.Adam(shape.parameters(), lr=lr)
     start = time.perf_counter()
     for step in range(steps):

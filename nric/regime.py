@@ -22,11 +22,19 @@ diagonal of A and B within ``UNIT_SIZE`` (0.25 to 8; the paper's examples span 1
 energies hold — and scales with the squared diagonal outside that band, so the same shape stored in
 millimetres, metres or micrometres gets the same interpolation (its bending ratio stays that of the band's
 edge). ``bending_ratio=`` in :func:`nric.geodesic.interpolate` (``--bending-ratio``) sets the regime directly.
+
+:func:`resolve_bending_weight` is the one place a weight is decided: :func:`nric.geodesic.interpolate`, the
+torch modules of :mod:`nric.nn`, the CLI and the viewer call it, so one pair gets one energy everywhere. For
+numpy input every function here returns Python floats. Torch tensors (which need not be imported for numpy
+use) give 0-d tensors computed with differentiable torch ops in the input's dtype and device, so a weight that
+depends on the shapes (the default outside ``UNIT_SIZE``, or one from a bending ratio) carries its derivative
+with respect to them; the branch on the size band reads the value on the host.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 
@@ -48,54 +56,125 @@ UNIT_SIZE = (0.25, 8.0)
 VALIDATED_BENDING_RATIOS = (1e-9, 10.0)
 
 
-def bounding_box_diagonal(*shapes) -> float:
-    """Diagonal of the bounding box of all vertices of ``shapes`` (each ``(n_vertices, 3)``)."""
+def _torch_of(*values):
+    """The torch module if any of ``values`` is a tensor (torch is never imported for numpy input), else None."""
+    torch = sys.modules.get("torch")
+    if torch is not None and any(isinstance(v, torch.Tensor) for v in values):
+        return torch
+    return None
+
+
+def _as_points(torch, S, like):
+    """``S`` as an ``(n, 3)`` tensor in the dtype and device of the tensor ``like`` (arrays are converted)."""
+    t = S if isinstance(S, torch.Tensor) else torch.as_tensor(np.asarray(S, np.float64))
+    return t.to(device=like.device, dtype=torch.promote_types(t.dtype, like.dtype)).reshape(-1, 3)
+
+
+def bounding_box_diagonal(*shapes):
+    """Diagonal of the bounding box of all vertices of ``shapes`` (each ``(n_vertices, 3)``).
+
+    A float for arrays; a differentiable 0-d tensor if any shape is a tensor.
+    """
+    torch = _torch_of(*shapes)
+    if torch is not None:
+        like = next(S for S in shapes if isinstance(S, torch.Tensor))
+        V = torch.cat([_as_points(torch, S, like) for S in shapes])
+        return torch.linalg.vector_norm(V.amax(0) - V.amin(0))
     V = np.concatenate([np.asarray(S, np.float64).reshape(-1, 3) for S in shapes])
     return float(np.linalg.norm(V.max(0) - V.min(0)))
 
 
-def mean_edge_length(V, edges) -> float:
-    """Mean length of the ``(n_edges, 2)`` vertex pairs ``edges`` of positions ``V``."""
+def mean_edge_length(V, edges):
+    """Mean length of the ``(n_edges, 2)`` vertex pairs ``edges`` of positions ``V``.
+
+    A float for an array; a differentiable 0-d tensor for a tensor ``V``.
+    """
+    torch = _torch_of(V)
+    if torch is not None:
+        e = torch.as_tensor(np.array(edges, np.int64), device=V.device)  # a copy: topology arrays are read-only
+        return torch.linalg.vector_norm(V[e[:, 1]] - V[e[:, 0]], dim=-1).mean()
     V = np.asarray(V, np.float64)
     edges = np.asarray(edges)
     return float(np.linalg.norm(V[edges[:, 1]] - V[edges[:, 0]], axis=1).mean())
 
 
-def default_bending_weight(A, B=None) -> float:
+def default_bending_weight(A, B=None):
     """The paper's 1e-3 for meshes of about unit size, scaled with the squared size outside ``UNIT_SIZE``.
 
     The size is the mean of the bounding-box diagonals of A and B, each taken on its own, so that moving
-    either end rigidly changes nothing.
+    either end rigidly changes nothing. A float, except outside the band for tensor shapes: a differentiable
+    0-d tensor (inside the band the weight does not depend on the shapes).
     """
     diagonal = bounding_box_diagonal(A) if B is None else 0.5 * (bounding_box_diagonal(A) + bounding_box_diagonal(B))
     lo, hi = UNIT_SIZE
-    if diagonal < lo:
+    # The band is decided on the value (a host read for device tensors).
+    size = float(diagonal.detach()) if hasattr(diagonal, "detach") else diagonal
+    if size < lo:
         return PAPER_BENDING_WEIGHT * (diagonal / lo) ** 2
-    if diagonal > hi:
+    if size > hi:
         return PAPER_BENDING_WEIGHT * (diagonal / hi) ** 2
     return PAPER_BENDING_WEIGHT
 
 
-def bending_ratio(bending_weight: float, A, edges) -> float:
-    """``bending_weight / mean_edge_length(A)^2`` (see the module docstring)."""
+def bending_ratio(bending_weight, A, edges) -> float:
+    """``bending_weight / mean_edge_length(A)^2`` (see the module docstring), as a float."""
+    torch = _torch_of(bending_weight, A)
+    if torch is not None:
+        with torch.no_grad():
+            weight = bending_weight.detach() if isinstance(bending_weight, torch.Tensor) else bending_weight
+            return float(weight / mean_edge_length(A.detach() if isinstance(A, torch.Tensor) else A, edges) ** 2)
     return float(bending_weight) / mean_edge_length(A, edges) ** 2
 
 
-def resolve_bending_weight(A, B, edges, bending_weight=None, bending_ratio_=None) -> tuple[float, str]:
+def _check_number(name: str, value) -> None:
+    """A finite number >= 0: a Python or numpy real, or a one-element floating-point tensor."""
+    torch = _torch_of(value)
+    if torch is not None:
+        ok = value.numel() == 1 and value.is_floating_point() and math.isfinite(float(value.detach())) \
+            and float(value.detach()) >= 0
+        if not ok:
+            raise NRICError(f"{name} must be a finite number >= 0 or a one-element float tensor holding one, got "
+                             f"a tensor of shape {tuple(value.shape)}, dtype {value.dtype}"
+                             + (f", value {float(value.detach())!r}" if value.numel() == 1 else ""))
+        return
+    if not (isinstance(value, (int, float, np.floating, np.integer)) and math.isfinite(value) and value >= 0):
+        raise NRICError(f"{name} must be a finite number >= 0, got {value!r}")
+
+
+def resolve_bending_weight(A, B, edges, bending_weight=None, bending_ratio_=None):
     """``(bending_weight, how)``: the weight given, the one of a given bending ratio, or the default.
 
-    ``how`` is ``"given"``, ``"from bending_ratio"`` or ``"default"``. Raises ``ValueError`` for both given,
-    or for a negative or non-finite value.
+    The one resolution of the bending weight, shared by every entry point (see the module docstring).
+
+    Parameters
+    ----------
+    A, B : (n_vertices, 3) float arrays or tensors
+        The shapes the weight is for (``B`` may be None: a single shape). The bending ratio refers to ``A``.
+    edges : (n_edges, 2) int array
+    bending_weight, bending_ratio_ : float or one-element float tensor, optional
+        At most one of them.
+
+    Returns
+    -------
+    bending_weight : float, or a 0-d tensor
+        A given weight is returned as given (a tensor stays one). A weight from a ratio or the default is a
+        float for arrays and, where it depends on tensor shapes or a tensor ratio, a differentiable tensor.
+    how : {"given", "from bending_ratio", "default"}
+
+    Raises
+    ------
+    NRICError (a ValueError)
+        Both given, or a negative or non-finite value.
     """
     if bending_weight is not None and bending_ratio_ is not None:
         raise NRICError("give bending_weight or bending_ratio, not both "
                          f"(got bending_weight={bending_weight!r}, bending_ratio={bending_ratio_!r})")
     for name, value in (("bending_weight", bending_weight), ("bending_ratio", bending_ratio_)):
-        if value is not None and not (isinstance(value, (int, float, np.floating, np.integer))
-                                      and math.isfinite(value) and value >= 0):
-            raise NRICError(f"{name} must be a finite number >= 0, got {value!r}")
+        if value is not None:
+            _check_number(name, value)
     if bending_weight is not None:
-        return float(bending_weight), "given"
+        return (bending_weight if _torch_of(bending_weight) else float(bending_weight)), "given"
     if bending_ratio_ is not None:
-        return float(bending_ratio_) * mean_edge_length(A, edges) ** 2, "from bending_ratio"
+        ratio = bending_ratio_.reshape(()) if _torch_of(bending_ratio_) else float(bending_ratio_)
+        return ratio * mean_edge_length(A, edges) ** 2, "from bending_ratio"
     return default_bending_weight(A, B), "default"

@@ -259,7 +259,7 @@ def test_float32_stays_float32(plate):
 
 def test_float64_never_downcast():
     A, _, F = _small_pair()
-    energy = ShellEnergyModule(F)
+    energy = ShellEnergyModule(F, reference=A)
     z = NRICMap(F)(torch.from_numpy(A))
     assert energy(z.float(), z).dtype == torch.float64  # mixed input promotes, never truncates
 
@@ -287,9 +287,9 @@ def test_energy_module_check_names_the_face(plate):
     bad = zB.clone()
     bad[0] = 10.0  # edge 0 longer than the other two sides of its faces together
     with pytest.raises(InadmissibleNRICError, match=r"z_def: deformed face \d+ .* violates the triangle inequality"):
-        ShellEnergyModule(F)(zA, bad)
-    assert ShellEnergyModule(F, check=False)(zA, bad).item() == float("inf")
-    assert "triangle inequality" in ShellEnergyModule(F).diagnose(zA, bad)
+        ShellEnergyModule(F, reference=A)(zA, bad)
+    assert ShellEnergyModule(F, check=False, reference=A)(zA, bad).item() == float("inf")
+    assert "triangle inequality" in ShellEnergyModule(F, reference=A).diagnose(zA, bad)
 
 
 def test_bad_arguments(plate):
@@ -308,3 +308,119 @@ def test_bad_arguments(plate):
         NRICShape(A, F, parametrization="raw").rebase()
     with pytest.raises(ValueError, match=r"V: expected shape \(\.\.\., n_vertices=121, 3\)"):
         NRICMap(F)(torch.zeros(120, 3, dtype=torch.float64))
+
+
+# --------------------------------------------------------------------------- the bending weight (one resolution)
+def _interpolate_weight(A, B, F, **kwargs):
+    """The bending weight nric.interpolate uses for the pair (a cheap linear run reports it)."""
+    return interpolate(A, B, F, 2, method="linear", **kwargs).report()["settings"]["bending_weight"]
+
+
+def test_shell_energy_module_needs_a_weight_or_a_reference():
+    A, B, F = _small_pair()
+    with pytest.raises(ValueError, match=r"bending_weight=None needs reference="):
+        ShellEnergyModule(F)
+    with pytest.raises(ValueError, match=r"bending_ratio needs reference="):
+        ShellEnergyModule(F, bending_ratio=0.1)
+    with pytest.raises(ValueError, match=r"bending_weight or bending_ratio, not both"):
+        ShellEnergyModule(F, bending_weight=1e-3, bending_ratio=0.1, reference=A)
+    with pytest.raises(ValueError, match=r"reference: expected positions of shape \(n_vertices=16, 3\)"):
+        ShellEnergyModule(F, reference=A[:-1])
+    for s in (1.0, 1000.0):  # inside the unit-size band and in millimetres
+        module = ShellEnergyModule(F, reference=(s * A, s * B))
+        assert module.bending_weight == _interpolate_weight(s * A, s * B, F)
+        assert module.bending_weight_source == "default"
+        stacked = ShellEnergyModule(F, reference=np.stack([s * A, s * B]))
+        assert stacked.bending_weight == module.bending_weight
+        ratio = ShellEnergyModule(F, reference=s * A, bending_ratio=0.1)
+        assert ratio.bending_weight == _interpolate_weight(s * A, s * B, F, bending_ratio=0.1)
+    assert ShellEnergyModule(F, reference=(1000 * A, 1000 * B)).bending_weight > 1e3 * 1e-3  # scaled with size^2
+    assert ShellEnergyModule(F, bending_weight=0.25).bending_weight == 0.25
+
+
+def test_discrete_geodesic_resolves_the_weight_per_pair_as_interpolate():
+    A, B, F = _small_pair()
+    s = 1000.0  # a pair in millimetres next to the same pair in metres
+    geo = DiscreteGeodesic(np.stack([A, s * A]), np.stack([B, s * B]), F, 3)
+    singles = [DiscreteGeodesic(A, B, F, 3), DiscreteGeodesic(s * A, s * B, F, 3)]
+    expected = [_interpolate_weight(A, B, F), _interpolate_weight(s * A, s * B, F)]
+    assert geo.bending_weights.tolist() == expected
+    assert [g.energy.bending_weight for g in singles] == expected
+    energies = geo()
+    for k, single in enumerate(singles):
+        assert abs(energies[k].item() - single().item()) <= 1e-12 * single().item()
+    with pytest.raises(RuntimeError, match="different bending weights"):
+        _ = geo.energy
+    geo.solve()
+    reference = interpolate(s * A, s * B, F, 3, skip=False)
+    assert abs(geo()[1].item() - reference.path_energy) <= 1e-10 * reference.path_energy
+
+
+# --------------------------------------------------------------------------- the rigid placement of NRICShape
+def _rotation(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def test_placement_is_the_identity_at_init_and_a_rigid_motion_of_its_parameters():
+    A, _, F = _small_pair()
+    shape = NRICShape(A, F)
+    assert shape.rotation_params.shape == (3,) and shape.translation_params.shape == (3,)
+    assert (shape() - torch.from_numpy(A)).abs().max() <= 1e-14 * bbox_diagonal(A)
+    R0, t0 = _rotation([1.0, -2.0, 0.5], 2.5), np.array([0.3, -0.1, 0.7])
+    with torch.no_grad():  # the axis-angle vector and the translation in units of the size
+        shape.rotation_params.copy_(torch.tensor(2.5 * np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5])))
+        shape.translation_params.copy_(torch.from_numpy(t0) / shape.placement_scale)
+    c = A.mean(0)
+    expected = (A - c) @ R0.T + c + t0
+    assert np.abs(shape().detach().numpy() - expected).max() <= 1e-14 * bbox_diagonal(A) * 10
+    assert np.abs(shape.rotation.detach().numpy() - R0).max() <= 1e-15 * 10
+    fixed = NRICShape(A, F, placement=False)
+    assert not hasattr(fixed, "rotation_params") and len(list(fixed.parameters())) == 2
+    assert torch.equal(fixed.rotation, torch.eye(3, dtype=torch.float64))
+
+
+def test_placement_reaches_a_rigidly_moved_target():
+    A, _, F = _small_pair()
+    target = torch.from_numpy((A - A.mean(0)) @ _rotation([0.2, 1.0, 0.3], 0.4).T + A.mean(0) + 0.2)
+    finals = {}
+    for placement in (True, False):
+        shape = NRICShape(A, F, placement=placement)
+        opt = torch.optim.Adam(shape.parameters(), lr=1e-2)
+        for _ in range(300):
+            opt.zero_grad()
+            loss = (shape() - target).pow(2).sum() + 10 * shape.integrability().pow(2).sum()
+            loss.backward()
+            opt.step()
+        finals[placement] = loss.item()
+    initial = (torch.from_numpy(A) - target).pow(2).sum().item()
+    # Measured: 2.5e-4 and 0.35 of the initial loss (Adam at a constant rate still wanders near the optimum).
+    assert finals[True] <= 1e-3 * initial  # a rigid motion away: the placement takes it
+    assert finals[False] >= 1e-1 * initial  # the seed face held as in A cannot follow
+
+
+def test_placement_gradcheck_and_batches():
+    A, B, F = _small_pair()
+    shape = NRICShape(A, F)
+    names = ("rotation_params", "translation_params", "dihedrals")
+
+    def forward(*values):
+        return functional_call(shape, dict(zip(names, values)), ())
+
+    rng = np.random.default_rng(3)
+    values = tuple((getattr(shape, n).detach() + 0.1 * torch.from_numpy(rng.standard_normal(getattr(shape, n).shape)))
+                   .requires_grad_() for n in names)
+    assert torch.autograd.gradcheck(forward, values)
+    assert torch.autograd.gradgradcheck(forward, values)
+    batch = NRICShape(np.stack([A, B]), F)
+    assert batch.rotation_params.shape == (2, 3) and batch.placement_center.shape == (2, 3)
+    with torch.no_grad():
+        batch.rotation_params.copy_(torch.tensor([[0.1, 0.2, 0.3], [-0.3, 0.0, 0.5]]))
+        batch.translation_params.copy_(torch.tensor([[0.1, 0.0, 0.0], [0.0, -0.2, 0.1]]))
+    for k, V in enumerate((A, B)):
+        single = NRICShape(V, F)
+        with torch.no_grad():
+            single.rotation_params.copy_(batch.rotation_params[k])
+            single.translation_params.copy_(batch.translation_params[k])
+        assert (batch()[k] - single()).abs().max() <= 1e-12

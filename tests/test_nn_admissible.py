@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import load_shared, procedural_meshes
+from conftest import REPO, load_shared, procedural_meshes
 
 from nric import shapes
+from nric.io import load_mesh
 from nric.coords import nric_map
 from nric.integrability import triangle_inequality_margins
 from nric.nn import NRICShape, admissible_lengths, length_box, length_parameters
@@ -97,25 +98,44 @@ def test_rebase_moves_the_reference_and_keeps_the_shape():
     assert (shape() - before).abs().max() <= 1e-14
 
 
-def test_adam_fit_rolled_plate_runs_1000_steps_with_finite_gradients():
-    """The issue's fit: NRICShape(plate121_rolledA) to rolledB, Adam lr 1e-3, loss |shape() - B|^2 + 10 |G|^2."""
-    A, F = load_shared("plate/plate121_rolledA.ply")
-    B, _ = load_shared("plate/plate121_rolledB.ply")
+DATA = REPO / "data"
+
+
+def _adam_fit(A, B, F, steps=1000):
+    """The README's fit: NRICShape(A) to B, Adam lr 1e-3, loss |shape() - B|^2 + 10 |G|^2; the losses."""
     shape = NRICShape(A, F)
     target = torch.from_numpy(B)
     opt = torch.optim.Adam(shape.parameters(), lr=1e-3)
     losses = []
-    for _ in range(1000):
+    for _ in range(steps):
         opt.zero_grad()
         loss = (shape() - target).pow(2).sum() + 10.0 * shape.integrability().pow(2).sum()
         loss.backward()
         assert all(torch.isfinite(p.grad).all() for p in shape.parameters())
         opt.step()
         losses.append(loss.item())
+    return shape, losses
+
+
+def test_adam_fit_rolled_plate_runs_1000_steps_with_finite_gradients():
+    """plate121_rolledA (a tube along y) to rolledB (a tube along x): 180 dihedrals change by 0.63 rad."""
+    A, F = load_shared("plate/plate121_rolledA.ply")
+    B, _ = load_shared("plate/plate121_rolledB.ply")
+    shape, losses = _adam_fit(A, B, F)
     z = shape.z.detach()
     assert bool((triangle_inequality_margins(z, shape.topo) > 0).all())
-    # The loss cannot reach 0: forward() places the seed face as in A, while B's seed face sits elsewhere (the
-    # infimum is about 2.8, found by L-BFGS). 1000 Adam steps from 19.5 get below 4.5.
+    # Integrated from A's seed face, B's NRIC give B turned by 176 degrees: the learnable placement turns it
+    # back. Without it (placement=False) the fit stalls at 22 % of the initial loss (19.5 -> 4.2); with it
+    # 1000 steps reach 7.4 % (1.8 % after 4000: the rest is the deformation itself, which is slow for Adam).
     assert losses[0] == pytest.approx(19.503051132308, rel=1e-9)
-    assert losses[-1] < 4.5
+    assert losses[-1] <= 0.08 * losses[0]
     assert all(b <= a * (1 + 1e-3) for a, b in zip(losses[::50], losses[50::50]))  # decreasing, 50 steps apart
+
+
+def test_readme_fit_reaches_one_percent_of_its_initial_loss():
+    """The README's snippet as written (data/plate, Adam lr 1e-3), run for 1000 steps."""
+    A, F = load_mesh(DATA / "plate" / "plate_rolledA.ply")
+    B, _ = load_mesh(DATA / "plate" / "plate_rolledB.ply")
+    shape, losses = _adam_fit(A, B, F)
+    assert losses[-1] <= 0.01 * losses[0]  # measured: 1.0e-4 of it (2.5e-4 with placement=False)
+    assert shape.rotation_params.abs().max() > 0  # the placement took part

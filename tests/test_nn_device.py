@@ -43,8 +43,9 @@ def _run(fn, x, shape):
     if x is None:
         params = list(shape.parameters())
         out = fn(None)
-        grads = torch.autograd.grad(out.pow(2).sum(), params, create_graph=True)
-        torch.autograd.grad(sum(g.sum() for g in grads), params)
+        # allow_unused: the integrability residual does not depend on the rigid placement's parameters.
+        grads = torch.autograd.grad(out.pow(2).sum(), params, create_graph=True, allow_unused=True)
+        torch.autograd.grad(sum(g.sum() for g in grads if g is not None), params, allow_unused=True)
         return out
     x = x.clone().requires_grad_()
     out = fn(x)
@@ -97,13 +98,14 @@ def test_forward_and_backward_on_the_meta_device():
 def test_energy_check_is_asynchronous_off_the_cpu():
     V, F = _mesh()
     z = NRICMap(F)(torch.tensor(V, device="meta"))
-    value = ShellEnergyModule(F)(z, z * 1.01)  # check=True: a device-side assertion, no host synchronisation
+    value = ShellEnergyModule(F, reference=V)(z, z * 1.01)  # check=True: a device-side assertion, no host synchronisation
     assert value.device.type == "meta"
 
 
 def test_torch_func_transforms():
     V, F = _mesh()
-    nmap, energy, integ = NRICMap(F), ShellEnergyModule(F), IntegrabilityModule(F)  # energy: check skipped inside
+    # The energy's admissibility check is skipped inside the transforms.
+    nmap, energy, integ = NRICMap(F), ShellEnergyModule(F, reference=V), IntegrabilityModule(F)
     decoder = NRICDecoder(F, reference=V, method="frames")
     Vt = torch.from_numpy(V)
     Vb = torch.stack([Vt, 1.1 * Vt, Vt + 0.01])

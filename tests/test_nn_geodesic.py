@@ -10,8 +10,11 @@ from conftest import load_shared
 
 from nric import shapes
 from nric.coords import nric_map
+from nric.energies import ShellEnergy
 from nric.geodesic import interpolate
-from nric.nn import GeodesicPath, NRICDecoder, geodesic_path
+from nric.integrability import Integrability
+from nric.nn import GeodesicPath, NRICDecoder, ShellEnergyModule, geodesic_path
+from nric.regime import default_bending_weight
 from nric.topology import Topology
 
 
@@ -166,7 +169,6 @@ def test_path_ends_energy_and_batches():
     assert Z.shape == (5, 2 * topo.n_edges)
     assert torch.equal(Z[0], nric_map(At, topo)) and torch.equal(Z[-1], nric_map(Bt, topo))
     assert info[0].success
-    assert info[0].fun == pytest.approx(interpolate(A, B, F, 4).path_energy, rel=1e-9)
     batched = geodesic_path(torch.stack([At, Bt]), torch.stack([Bt, At]), F, 4)
     assert (batched[0] - Z).abs().max() <= 1e-12
     assert (batched[1] - geodesic_path(Bt, At, F, 4)).abs().max() <= 1e-12
@@ -210,3 +212,98 @@ def test_bad_arguments():
         geodesic_path(At, Bt, F, 2, bending_weight=torch.ones(2, dtype=torch.float64))
     with pytest.raises(ValueError, match=r"pair: expected a tensor of shape \(\.\.\., 2, n_vertices, 3\)"):
         GeodesicPath(F, 2)(At)
+
+
+def test_geodesic_is_a_kkt_point_and_its_derivative_matches_differences():
+    """Checked independently of the solver: the KKT residual of the path energy under integrability, computed
+    here with autograd (energy gradient and constraint Jacobian, least-squares multipliers), and a central
+    difference of re-solved geodesics."""
+    A, B, F = _pair("double_square")
+    topo = Topology.from_faces(F)
+    K, E = 4, topo.n_edges
+    At, Bt = torch.tensor(A, requires_grad=True), torch.from_numpy(B)
+    Z = geodesic_path(At, Bt, F, K)
+    energy = ShellEnergy(topo, bending_weight=default_bending_weight(A, B))
+    constraints = Integrability(topo)
+    free = np.concatenate([np.arange(E), E + np.asarray(topo.interior_edges)])  # lengths, interior angles
+    columns = (2 * E * np.arange(K - 1)[:, None] + free).reshape(-1)
+
+    def kkt_residual(Z_path):
+        inner = Z_path[1:-1].detach().clone().requires_grad_()
+        path = torch.cat([Z_path[:1].detach(), inner, Z_path[-1:].detach()])
+        (g,) = torch.autograd.grad(K * energy.value(path[:-1], path[1:]).sum(), inner)
+        J = torch.autograd.functional.jacobian(lambda x: constraints.values(x).reshape(-1), inner.detach())
+        J = J.reshape(-1, (K - 1) * 2 * E)[:, columns]  # (n_constraints, n_free), block diagonal
+        g = g.reshape(-1)[columns]
+        lam = torch.linalg.lstsq(J.T, g[:, None], driver="gelsd").solution[:, 0]
+        return float((g - J.T @ lam).abs().max()), float(g.abs().max()), \
+            float(constraints.values(inner.detach()).abs().max())
+
+    residual, g_max, violation = kkt_residual(Z.detach())
+    assert violation <= 1e-12  # every inner shape is a mesh's NRIC
+    assert residual <= 1e-10 * g_max  # stationary on the constraint manifold (the solver stops at 1e-11)
+    t = torch.linspace(0, 1, K + 1, dtype=torch.float64)[:, None]
+    blend_residual, _, _ = kkt_residual((1 - t) * Z[0].detach() + t * Z[-1].detach())
+    assert blend_residual >= 1e-4 * g_max  # the check can fail: the linear blend is no KKT point
+
+    # The derivative: autograd against a central difference of re-solved geodesics, in a random direction.
+    w = _weights(Z.shape, 9)
+    (gA,) = torch.autograd.grad((w * Z).sum(), At)
+    dA = torch.from_numpy(np.random.default_rng(11).standard_normal(A.shape))
+    h = 1e-6
+    with torch.no_grad():
+        fd = (float((w * geodesic_path(At + h * dA, Bt, F, K)).sum())
+              - float((w * geodesic_path(At - h * dA, Bt, F, K)).sum())) / (2 * h)
+    assert abs(fd - float((gA * dA).sum())) <= 1e-5 * abs(fd)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1000.0])
+def test_default_weight_gives_interpolates_path_energy_in_any_unit(scale):
+    """The same pair in metres and in millimetres: geodesic_path, GeodesicPath and ShellEnergyModule resolve the
+    bending weight as nric.interpolate does (nric.regime.resolve_bending_weight), so the energies agree."""
+    A, B, F = _pair("double_square")
+    A, B = scale * A, scale * B
+    K = 3
+    At, Bt = torch.from_numpy(A), torch.from_numpy(B)
+    result = interpolate(A, B, F, K)
+    Z, info = geodesic_path(At, Bt, F, K, return_info=True)
+    assert info[0].fun == pytest.approx(result.path_energy, rel=1e-10)
+    module = GeodesicPath(F, K)
+    module(torch.stack([At, Bt]))
+    assert module.last_info[0].fun == pytest.approx(result.path_energy, rel=1e-10)
+    energy = ShellEnergyModule(F, reference=(A, B))
+    assert energy.bending_weight == result.report()["settings"]["bending_weight"]
+    assert float(K * energy(Z[:-1], Z[1:]).sum()) == pytest.approx(result.path_energy, rel=1e-10)
+    by_ratio = interpolate(A, B, F, K, bending_ratio=0.05)
+    _, info = geodesic_path(At, Bt, F, K, bending_ratio=0.05, return_info=True)
+    assert info[0].fun == pytest.approx(by_ratio.path_energy, rel=1e-10)
+
+
+def test_size_dependent_weights_are_differentiated():
+    """In millimetres the default weight grows with the size of A and B, and a bending ratio's weight with the
+    mean edge length of A: both are part of the geodesic's derivative (and a tensor ratio gets a gradient)."""
+    A, B, F = _pair("double_square")
+    s, K, h = 1000.0, 3, 1e-6
+    # Noise breaks the ties in the bounding box (the extreme coordinates of a flat sheet are shared by several
+    # vertices, where the diagonal is not differentiable: a central difference sees one side only).
+    rng = np.random.default_rng(14)
+    A, B = s * (A + 1e-3 * rng.standard_normal(A.shape)), s * (B + 1e-3 * rng.standard_normal(B.shape))
+    dA = torch.from_numpy(np.random.default_rng(12).standard_normal(A.shape))
+    for options in ({}, {"bending_ratio": 0.05}):
+        At = torch.tensor(A, requires_grad=True)
+        Z = geodesic_path(At, torch.from_numpy(B), F, K, **options)
+        w = _weights(Z.shape, 10)
+        (gA,) = torch.autograd.grad((w * Z).sum(), At)
+        with torch.no_grad():
+            fd = (float((w * geodesic_path(At + s * h * dA, torch.from_numpy(B), F, K, **options)).sum())
+                  - float((w * geodesic_path(At - s * h * dA, torch.from_numpy(B), F, K, **options)).sum())) / (2 * h)
+        assert abs(fd - s * float((gA * dA).sum())) <= 1e-5 * abs(fd)
+    ratio = torch.tensor(0.05, dtype=torch.float64, requires_grad=True)
+    At, Bt = torch.from_numpy(A), torch.from_numpy(B)
+    Z = geodesic_path(At, Bt, F, K, bending_ratio=ratio)
+    w = _weights(Z.shape, 13)
+    (g_ratio,) = torch.autograd.grad((w * Z).sum(), ratio)
+    with torch.no_grad():
+        fd = (float((w * geodesic_path(At, Bt, F, K, bending_ratio=0.05 + 1e-6)).sum())
+              - float((w * geodesic_path(At, Bt, F, K, bending_ratio=0.05 - 1e-6)).sum())) / 2e-6
+    assert abs(fd - float(g_ratio)) <= 1e-5 * abs(fd)

@@ -50,7 +50,7 @@ from ..path import NRICPathProblem, free_indices
 from ..topology import as_topology as _as_topology
 from .implicit import StationaryProblem, stationary_point
 
-__all__ = ["geodesic_path", "GeodesicPath"]
+__all__ = ["geodesic_path", "GeodesicPath", "pair_bending_weight"]
 
 
 def _energy_parameter(value, name: str):
@@ -261,11 +261,39 @@ class _GeodesicKKT(StationaryProblem):
         return torch.from_numpy(np.concatenate([u, v])).to(rhs.dtype)
 
 
+def pair_bending_weight(A, B, topo, bending_weight=None, bending_ratio=None):
+    """The bending weight of the pair ``(A, B)`` (tensors ``(n_vertices, 3)``), by
+    :func:`nric.regime.resolve_bending_weight`, the resolution :func:`nric.geodesic.interpolate` uses.
+
+    Returns a float, or a 0-d float64 CPU tensor where the weight is a tensor: given as one, or depending on
+    shapes or a ratio that require grad (the default outside the unit-size band and a weight from a bending
+    ratio depend on A and B, and that dependence is part of the geodesic's derivative; the bounding box is
+    piecewise smooth: where several vertices share an extreme coordinate, torch's ``amax`` splits the gradient
+    among them).
+    """
+    from ..regime import resolve_bending_weight
+
+    for value, name in ((bending_weight, "bending_weight"), (bending_ratio, "bending_ratio")):
+        if value is not None:
+            _energy_parameter(value, name)  # a number or a one-element float tensor (the sign: below)
+    grad = torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad
+                                           for t in (A, B, bending_ratio))
+    to64 = lambda t: t.to(device="cpu", dtype=torch.float64)  # noqa: E731
+    if grad:
+        weight, _ = resolve_bending_weight(to64(A), to64(B), topo.edges, bending_weight, bending_ratio)
+    else:  # the arrays interpolate sees: the same float, bit for bit
+        weight, _ = resolve_bending_weight(to64(A.detach()).numpy(), to64(B.detach()).numpy(), topo.edges,
+                                           bending_weight, bending_ratio)
+    return _energy_parameter(weight, "bending_weight")
+
+
 def _geodesic_one(A, B, topo, n_steps, energy_weights, start, solver_options, rho_ratio, spd_backend):
     dtype, device = A.dtype, A.device
     to64 = lambda t: t.to(device="cpu", dtype=torch.float64)  # noqa: E731
     z_start = nric_map(to64(A), topo)
     z_end = nric_map(to64(B), topo)
+    bending_weight, bending_ratio, mu, lam = energy_weights
+    energy_weights = (pair_bending_weight(A, B, topo, bending_weight, bending_ratio), mu, lam)
     energy = _PathEnergy(topo, *energy_weights)
     problem = _GeodesicKKT(topo, energy, n_steps, start, solver_options, rho_ratio, spd_backend)
     tensor_weights = tuple(w for w in energy_weights if isinstance(w, torch.Tensor))
@@ -275,8 +303,8 @@ def _geodesic_one(A, B, topo, n_steps, energy_weights, start, solver_options, rh
     return Z.to(device=device, dtype=dtype), problem
 
 
-def geodesic_path(A, B, F, n_steps: int, *, bending_weight=1e-3, mu=1.0, lam=1.0, start="linear",
-                  rho_ratio: float = 1e4, spd_backend: str = "auto", return_info: bool = False,
+def geodesic_path(A, B, F, n_steps: int, *, bending_weight=None, mu=1.0, lam=1.0, bending_ratio=None,
+                  start="linear", rho_ratio: float = 1e4, spd_backend: str = "auto", return_info: bool = False,
                   **solver_options):
     """NRIC of the time-discrete geodesic from A to B, differentiable in A, B and the energy parameters.
 
@@ -288,7 +316,13 @@ def geodesic_path(A, B, F, n_steps: int, *, bending_weight=1e-3, mu=1.0, lam=1.0
     n_steps : int
         ``K >= 2`` segments.
     bending_weight, mu, lam : float or one-element tensor
-        Shell energy parameters (NRIC.md §5); tensors that require grad get gradients.
+        Shell energy parameters (NRIC.md §5); tensors that require grad get gradients. The default bending
+        weight (``None``) is :func:`nric.interpolate`'s, resolved per pair by
+        :func:`nric.regime.resolve_bending_weight`: the paper's 1e-3 for meshes of about unit size, scaled with
+        the squared size otherwise (then it depends on A and B, and the gradient includes that dependence).
+    bending_ratio : float or one-element tensor, optional
+        The weight in scale-free form, ``bending_weight / mean_edge_length(A)^2`` (instead of
+        ``bending_weight``; see :mod:`nric.regime`); differentiable in A and in a tensor ratio.
     start : {"linear", "half"} or (K + 1, 2 * n_edges) array
         Start path of the solver (or the path itself, e.g. a previous solution for a warm start).
     rho_ratio : float
@@ -325,8 +359,10 @@ def geodesic_path(A, B, F, n_steps: int, *, bending_weight=1e-3, mu=1.0, lam=1.0
     topo = _as_topology(F, A.shape[-2])
     if topo.n_vertices != A.shape[-2]:
         raise ValueError(f"A: expected {topo.n_vertices} vertices (from F), got {A.shape[-2]}")
-    weights = tuple(_energy_parameter(v, n) for v, n in ((bending_weight, "bending_weight"), (mu, "mu"), (lam, "lam")))
-    _PathEnergy(topo, *weights)  # validates the values
+    mu, lam = _energy_parameter(mu, "mu"), _energy_parameter(lam, "lam")
+    # The bending weight is resolved per pair (it may depend on the pair's size) in _geodesic_one; the first
+    # pair's resolution validates bending_weight and bending_ratio before any solve.
+    weights = (bending_weight, bending_ratio, mu, lam)
     batch = A.shape[:-2]
     A_flat, B_flat = A.reshape(-1, *A.shape[-2:]), B.reshape(-1, *B.shape[-2:])
     paths, infos = [], []
@@ -348,18 +384,24 @@ class GeodesicPath(nn.Module):
     F : (n_faces, 3) int array or Topology
     n_steps : int
     bending_weight, mu, lam : float or tensor
-        ``nn.Parameter`` values are registered as parameters and receive gradients.
+        ``nn.Parameter`` values are registered as parameters and receive gradients. ``bending_weight=None``
+        (default): resolved per pair as in :func:`geodesic_path` (:func:`nric.regime.resolve_bending_weight`).
+    bending_ratio : float or tensor, optional
+        Scale-free form of the bending weight (instead of ``bending_weight``).
     **options
         Further keyword arguments of :func:`geodesic_path`.
     """
 
-    def __init__(self, F, n_steps: int, *, bending_weight=1e-3, mu=1.0, lam=1.0, **options):
+    def __init__(self, F, n_steps: int, *, bending_weight=None, mu=1.0, lam=1.0, bending_ratio=None, **options):
         super().__init__()
         if int(n_steps) != n_steps or n_steps < 2:
             raise ValueError(f"n_steps: expected an integer >= 2 (a path with inner shapes), got {n_steps!r}")
         self.topo = _as_topology(F)
         self.n_steps = int(n_steps)
-        self.bending_weight, self.mu, self.lam = bending_weight, mu, lam
+        if bending_weight is not None and bending_ratio is not None:
+            raise ValueError("GeodesicPath: give bending_weight or bending_ratio, not both "
+                             f"(got bending_weight={bending_weight!r}, bending_ratio={bending_ratio!r})")
+        self.bending_weight, self.mu, self.lam, self.bending_ratio = bending_weight, mu, lam, bending_ratio
         self.options = options
         self.last_info = None
 
@@ -370,7 +412,8 @@ class GeodesicPath(nn.Module):
                                  f"{tuple(A.shape) if isinstance(A, torch.Tensor) else type(A).__name__}")
             A, B = A.select(-3, 0), A.select(-3, 1)
         Z, self.last_info = geodesic_path(A, B, self.topo, self.n_steps, bending_weight=self.bending_weight,
-                                          mu=self.mu, lam=self.lam, return_info=True, **self.options)
+                                          bending_ratio=self.bending_ratio, mu=self.mu, lam=self.lam,
+                                          return_info=True, **self.options)
         return Z
 
     def extra_repr(self) -> str:

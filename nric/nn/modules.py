@@ -62,25 +62,97 @@ class NRICMap(nn.Module):
         return f"n_vertices={self.topo.n_vertices}, n_edges={self.topo.n_edges}"
 
 
+def _reference_pair(reference, n_vertices: int):
+    """``reference`` (positions ``(n_vertices, 3)``, a pair ``(A, B)`` or a ``(2, n_vertices, 3)`` array) as
+    ``(A, B or None)`` float64 CPU tensors."""
+    if isinstance(reference, (tuple, list)):
+        if len(reference) != 2:
+            raise ValueError(f"reference: expected positions (n_vertices, 3) or a pair (A, B), got a sequence of "
+                             f"{len(reference)} items")
+        A, B = _positions(reference[0], "reference[0]"), _positions(reference[1], "reference[1]")
+    else:
+        V = _positions(reference, "reference")
+        if V.ndim == 3 and V.shape[0] == 2:
+            A, B = V[0], V[1]
+        else:
+            A, B = V, None
+    for name, X in (("reference", A), ("reference", B)):
+        if X is not None and X.shape != (n_vertices, 3):
+            raise ValueError(f"{name}: expected positions of shape (n_vertices={n_vertices}, 3) or a pair of them, "
+                             f"got {tuple(X.shape)}")
+    return A, B
+
+
+def _resolve_weight(A, B, topo, bending_weight, bending_ratio) -> tuple[float, str]:
+    """:func:`nric.regime.resolve_bending_weight` of float64 CPU positions (a float: positions are data here)."""
+    from ..regime import resolve_bending_weight
+
+    as_array = lambda X: None if X is None else X.numpy()  # noqa: E731 (a given weight needs no shape)
+    weight, how = resolve_bending_weight(as_array(A), as_array(B), topo.edges, bending_weight, bending_ratio)
+    return float(weight), how
+
+
 class ShellEnergyModule(nn.Module):
     """``forward(z_ref, z_def) -> W``: the discrete shell energy (NRIC.md §5), batched over leading dims.
+
+    The bending weight is fixed at construction. NRIC alone do not carry the size the default weight scales
+    with (the bounding box of the mesh), and a weight re-resolved from every ``z_ref`` would make ``W`` a
+    different functional (no longer ``membrane + w * bending`` with one ``w``), so the default is resolved from
+    the ``reference`` shape given here, exactly as :func:`nric.interpolate` resolves it for a pair.
 
     Parameters
     ----------
     faces : (n_faces, 3) int array or Topology
-    bending_weight, mu, lam : float
+    bending_weight : float, optional
+        The weight as is. ``None`` (default): resolved from ``reference`` by
+        :func:`nric.regime.resolve_bending_weight` (the paper's 1e-3 for meshes of about unit size, scaled with
+        the squared size otherwise, or from ``bending_ratio``).
+    mu, lam : float
     check : bool
         ``True`` (default): inadmissible NRIC are an error. For CPU tensors the error is raised at once,
         naming the face (:class:`~nric.errors.InadmissibleNRICError`); on other devices the test is an
         asynchronous device-side assertion (no host synchronisation; the error surfaces at the next
         synchronisation; :meth:`diagnose` names the face). Skipped inside ``torch.func`` transforms.
         ``False``: the energy is ``+inf`` there.
+    reference : (n_vertices, 3) array or tensor, or a pair (A, B), optional
+        The shape (or the pair, as for a path from A to B) the default weight and ``bending_ratio`` refer to.
+        Required unless ``bending_weight`` is given.
+    bending_ratio : float, optional
+        ``bending_weight / mean_edge_length(reference)^2`` (instead of ``bending_weight``; see
+        :mod:`nric.regime`).
+
+    Attributes
+    ----------
+    bending_weight : float
+        The weight used; ``bending_weight_source`` says where it came from (``"given"``, ``"from
+        bending_ratio"``, ``"default"``).
+
+    Raises
+    ------
+    ValueError
+        Neither ``bending_weight`` nor ``reference`` given, both ``bending_weight`` and ``bending_ratio``, or
+        a negative or non-finite value.
     """
 
-    def __init__(self, faces, bending_weight: float = 1e-3, mu: float = 1.0, lam: float = 1.0, check: bool = True):
+    def __init__(self, faces, bending_weight: float | None = None, mu: float = 1.0, lam: float = 1.0,
+                 check: bool = True, *, reference=None, bending_ratio: float | None = None):
         super().__init__()
         self.topo = _topology(faces)
-        self.energy = ShellEnergy(self.topo, bending_weight=bending_weight, mu=mu, lam=lam)
+        if reference is None:
+            if bending_ratio is not None:
+                raise ValueError("ShellEnergyModule: bending_ratio needs reference= (the mesh whose mean edge length "
+                                 "it refers to); pass reference=V, or give bending_weight instead")
+            if bending_weight is None:
+                raise ValueError(
+                    "ShellEnergyModule: bending_weight=None needs reference= (the mesh, or the pair (A, B), whose "
+                    "size the default weight scales with; z alone does not carry it); pass reference=V or an "
+                    "explicit bending_weight= (the paper's 1e-3 suits meshes of about unit size)")
+            A = B = None
+        else:
+            A, B = _reference_pair(reference, self.topo.n_vertices)
+        weight, how = _resolve_weight(A, B, self.topo, bending_weight, bending_ratio)
+        self.bending_weight, self.bending_weight_source = weight, how
+        self.energy = ShellEnergy(self.topo, bending_weight=weight, mu=mu, lam=lam)
         self.check = bool(check)
 
     def forward(self, z_ref: torch.Tensor, z_def: torch.Tensor) -> torch.Tensor:
@@ -126,8 +198,9 @@ class NRICShape(nn.Module):
     Parameters
     ----------
     V : (..., n_vertices, 3) array or tensor
-        Initial positions (any leading batch shape); they also fix the rigid placement of ``forward()`` (the
-        seed face of each component is placed as in ``V``) and, by default, the reference lengths.
+        Initial positions (any leading batch shape); they also fix the start of the rigid placement of
+        ``forward()`` (the seed face of each component is integrated as in ``V``, then moved by the learnable
+        placement) and, by default, the reference lengths.
     F : (n_faces, 3) int array or Topology
     parametrization : {"admissible", "raw"}
         ``"admissible"`` (default): lengths are ``l0 * exp(w * tanh(u / w))`` of a parameter ``u`` (see
@@ -136,19 +209,36 @@ class NRICShape(nn.Module):
         ``lengths`` and ``dihedrals`` are the parameters themselves, as in earlier versions.
     fraction : float
         Box fraction of the admissible map.
+    placement : bool
+        ``True`` (default): a learnable rigid motion moves the integrated shape, so a fit can rotate and
+        translate it (NRIC fix a shape only up to one; without it the seed face stays where it is in ``V``, and
+        a target that is moved rigidly against ``V`` cannot be reached). ``False``: the seed face of every
+        component stays as in ``V`` (the earlier behaviour).
 
     Attributes
     ----------
     length_params : (..., n_edges) nn.Parameter
         ``u`` (admissible parametrisation only).
     dihedrals : (..., n_edges) nn.Parameter
+    rotation_params : (..., 3) nn.Parameter
+        Axis-angle vector (radians) of the placement's rotation about ``placement_center``; zero at init
+        (``placement=True`` only).
+    translation_params : (..., 3) nn.Parameter
+        The placement's translation in units of ``placement_scale`` (so that an optimiser's step means the
+        same for any mesh size, as ``length_params`` are relative); zero at init (``placement=True`` only).
+    rotation : (..., 3, 3) tensor, translation : (..., 3) tensor
+        The placement: ``forward() = (X - c) @ rotation^T + c + translation`` for the integrated positions
+        ``X`` and ``c = placement_center`` (identity when ``placement=False``).
     lengths : (..., n_edges) tensor
         A parameter (raw) or the differentiable image of ``length_params`` (admissible).
     anchor : (..., n_vertices, 3) buffer
+    placement_center : (..., 3) buffer, placement_scale : (..., 1) buffer
+        Centroid and bounding-box diagonal of ``V`` (``placement=True`` only).
     reference_lengths, length_box : (..., n_edges) buffers (admissible parametrisation only)
     """
 
-    def __init__(self, V, F, *, parametrization: str = "admissible", fraction: float = DEFAULT_FRACTION):
+    def __init__(self, V, F, *, parametrization: str = "admissible", fraction: float = DEFAULT_FRACTION,
+                 placement: bool = True):
         super().__init__()
         if parametrization not in PARAMETRIZATIONS:
             raise ValueError(f"parametrization: expected one of {PARAMETRIZATIONS}, got {parametrization!r}")
@@ -172,6 +262,15 @@ class NRICShape(nn.Module):
             self.length_params = nn.Parameter(torch.zeros_like(z[..., :E]))
         self.dihedrals = nn.Parameter(z[..., E:].clone())
         self._integrability = Integrability(self.topo)
+        self.placement = bool(placement)
+        if self.placement:
+            # Rotation about the centroid (not the origin): rotation and translation then act nearly
+            # independently, which keeps the optimisation well conditioned wherever the mesh sits.
+            self.register_buffer("placement_center", V.mean(-2))
+            self.register_buffer("placement_scale", torch.linalg.vector_norm(V.amax(-2) - V.amin(-2), dim=-1,
+                                                                             keepdim=True))
+            self.rotation_params = nn.Parameter(torch.zeros(*V.shape[:-2], 3, dtype=torch.float64))
+            self.translation_params = nn.Parameter(torch.zeros(*V.shape[:-2], 3, dtype=torch.float64))
 
     def __getattr__(self, name):
         if name == "lengths" and self.__dict__.get("parametrization") == "admissible":
@@ -189,11 +288,38 @@ class NRICShape(nn.Module):
             return torch.cat([self.lengths, self.dihedrals], dim=-1)
         return torch.cat([self.lengths, self.dihedrals * self._interior_mask], dim=-1)
 
+    @property
+    def rotation(self) -> torch.Tensor:
+        """``(..., 3, 3)`` rotation of the placement: the exponential of the skew matrix of ``rotation_params``
+        (smooth everywhere, the identity at 0; differentiable to any order)."""
+        if not self.placement:
+            eye = torch.eye(3, dtype=self.anchor.dtype, device=self.anchor.device)
+            return eye.expand(*self.batch_shape, 3, 3)
+        w = self.rotation_params
+        zero = torch.zeros_like(w[..., 0])
+        x, y, z = w.unbind(-1)
+        skew = torch.stack([torch.stack([zero, -z, y], -1), torch.stack([z, zero, -x], -1),
+                            torch.stack([-y, x, zero], -1)], -2)
+        return torch.linalg.matrix_exp(skew)
+
+    @property
+    def translation(self) -> torch.Tensor:
+        """``(..., 3)`` translation of the placement (``placement_scale * translation_params``)."""
+        if not self.placement:
+            return self.anchor.new_zeros(*self.batch_shape, 3)
+        return self.placement_scale.to(self.translation_params.dtype) * self.translation_params
+
     def forward(self) -> torch.Tensor:
         """``(..., n_vertices, 3)`` positions integrated from the NRIC along the dual tree (exact if integrable),
-        seed faces placed as in ``anchor``; differentiable, finite values and gradients for any parameters."""
+        seed faces placed as in ``anchor``, then moved by the learnable rigid placement; differentiable, finite
+        values and gradients for any parameters."""
         z = self.z
-        return reconstruct_frames(z, self.topo, like=self.anchor.to(z.dtype))
+        X = reconstruct_frames(z, self.topo, like=self.anchor.to(z.dtype))
+        if not self.placement:
+            return X
+        c = self.placement_center.to(X.dtype)[..., None, :]
+        R = self.rotation.to(X.dtype)
+        return (X - c) @ R.transpose(-1, -2) + c + self.translation.to(X.dtype)[..., None, :]
 
     def integrability(self) -> torch.Tensor:
         """``(..., 3 * n_interior_vertices)`` residual ``G(z)``; zero exactly when the NRIC are a mesh's."""
@@ -211,7 +337,7 @@ class NRICShape(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"batch_shape={tuple(self.batch_shape)}, n_vertices={self.topo.n_vertices}, "
-                f"n_edges={self.topo.n_edges}, parametrization={self.parametrization!r}")
+                f"n_edges={self.topo.n_edges}, parametrization={self.parametrization!r}, placement={self.placement}")
 
 
 class DiscreteGeodesic(nn.Module):
@@ -228,11 +354,24 @@ class DiscreteGeodesic(nn.Module):
     n_steps : int
         ``K``; ``z_inner`` holds ``K - 1`` shapes per pair.
     bending_weight, mu, lam : float
+        ``bending_weight=None`` (default): resolved per pair from A and B by
+        :func:`nric.regime.resolve_bending_weight`, as :func:`nric.interpolate` does (the paper's 1e-3 for
+        meshes of about unit size, scaled with the squared size otherwise).
+    bending_ratio : float, optional
+        ``bending_weight / mean_edge_length(A)^2`` (instead of ``bending_weight``), per pair.
     start : {"linear", "half", "least-squares"}
+
+    Attributes
+    ----------
+    bending_weights : (...) float64 buffer
+        The weight of every pair (``batch_shape``).
+
+    The ends are fixed, so no rigid placement is learnt (the path energy does not depend on one); :meth:`vertices`
+    integrates every shape with the seed face placed as in A.
     """
 
-    def __init__(self, A, B, F, n_steps: int, *, bending_weight: float = 1e-3, mu: float = 1.0, lam: float = 1.0,
-                 start: str = "linear"):
+    def __init__(self, A, B, F, n_steps: int, *, bending_weight: float | None = None, mu: float = 1.0,
+                 lam: float = 1.0, bending_ratio: float | None = None, start: str = "linear"):
         super().__init__()
         from ..geodesic import start_path
 
@@ -244,11 +383,24 @@ class DiscreteGeodesic(nn.Module):
                              f"{tuple(B.shape)}")
         self.topo = _topology(F, A.shape[-2])
         self.n_steps = int(n_steps)
-        self.energy = ShellEnergy(self.topo, bending_weight=bending_weight, mu=mu, lam=lam)
+        self.mu, self.lam = float(mu), float(lam)
         self._integrability = Integrability(self.topo)
         zA, zB = nric_map(A, self.topo).detach(), nric_map(B, self.topo).detach()
         batch = A.shape[:-2]
         flat_A, flat_zA, flat_zB = A.reshape(-1, *A.shape[-2:]), zA.reshape(-1, zA.shape[-1]), zB.reshape(-1, zA.shape[-1])
+        flat_B = B.reshape(-1, *B.shape[-2:])
+        weights = [_resolve_weight(a, b, self.topo, bending_weight, bending_ratio)[0]
+                   for a, b in zip(flat_A, flat_B)]  # loop over pairs: each pair's size decides its weight
+        self._pair_weights = weights  # exact floats: the keys of _energies (the buffer follows .to(dtype))
+        self.register_buffer("bending_weights", torch.tensor(weights, dtype=torch.float64).reshape(batch),
+                             persistent=False)
+        self._energies = {w: ShellEnergy(self.topo, bending_weight=w, mu=mu, lam=lam) for w in set(weights)}
+        if len(self._energies) > 1:
+            # Pairs of different sizes: W = W_mem + w_pair * W_bend, both parts batched over all pairs.
+            self._split = (ShellEnergy(self.topo, bending_weight=0.0, mu=mu, lam=lam),
+                           ShellEnergy(self.topo, bending_weight=1.0, membrane_weight=0.0))
+        else:
+            self._split = None
         starts = [start_path(flat_zA[k].numpy(), flat_zB[k].numpy(), self.n_steps, start, topo=self.topo,
                              V_start=flat_A[k].numpy())[1:-1] for k in range(flat_zA.shape[0])]  # loop over pairs
         Z0 = torch.from_numpy(np.ascontiguousarray(np.stack(starts))).reshape(*batch, self.n_steps - 1, zA.shape[-1])
@@ -267,10 +419,23 @@ class DiscreteGeodesic(nn.Module):
         dt = self.z_inner.dtype
         return torch.cat([self.z_start.to(dt)[..., None, :], self.z_inner, self.z_end.to(dt)[..., None, :]], dim=-2)
 
+    @property
+    def energy(self) -> ShellEnergy:
+        """The shell energy of the pairs (one weight for all of them; see :attr:`bending_weights`)."""
+        if self._split is not None:
+            raise RuntimeError("energy: the pairs of this batch have different bending weights (see "
+                                 "bending_weights); step_energies() evaluates each with its own")
+        return next(iter(self._energies.values()))
+
     def step_energies(self) -> torch.Tensor:
         """``(..., K)`` segment energies ``W[z_s, z_{s+1}]`` (``+inf`` where inadmissible)."""
         Z = self.path()
-        return self.energy.value(Z[..., :-1, :], Z[..., 1:, :], check=False)
+        ref, deformed = Z[..., :-1, :], Z[..., 1:, :]
+        if self._split is None:
+            return self.energy.value(ref, deformed, check=False)
+        membrane, bending = self._split
+        weight = self.bending_weights.to(Z.dtype)[..., None]
+        return membrane.value(ref, deformed, check=False) + weight * bending.value(ref, deformed, check=False)
 
     def forward(self) -> torch.Tensor:
         """Path energy ``K * sum_s W[z_s, z_{s+1}]``, shape ``batch_shape`` (differentiable in ``z_inner``)."""
@@ -295,9 +460,10 @@ class DiscreteGeodesic(nn.Module):
         ze = self.z_end.detach().cpu().double().reshape(-1, E2)
         inner = self.z_inner.detach().cpu().double().reshape(-1, self.n_steps - 1, E2)
         results, solved = [], []
+        weights = self._pair_weights
         for k in range(zs.shape[0]):  # loop over pairs: one solve each
-            problem = NRICPathProblem(self.topo, self.energy, zs[k].numpy(), ze[k].numpy(), self.n_steps,
-                                      self._integrability)
+            problem = NRICPathProblem(self.topo, self._energies[weights[k]], zs[k].numpy(), ze[k].numpy(),
+                                      self.n_steps, self._integrability)
             result = kkt_newton(problem, problem.x_from_path(inner[k].numpy()), **solver_options)
             solved.append(problem.path(result.x)[1:-1])
             results.append(result)
