@@ -9,7 +9,8 @@ NRICDecoder          ``z (..., 2E) -> V (..., n_vertices, 3)``: least squares ov
 ShellEnergyModule    ``W[z_ref, z_def]`` (membrane + bending), optional asynchronous admissibility check
 IntegrabilityModule  ``G(z)``: the quaternion integrability residuals
 NRICShape            learnable NRIC of one mesh or a batch; admissible by construction (every triangle valid for
-                     any parameter value); ``forward()`` gives positions, ``integrability()`` the residuals
+                     any parameter value) and a learnable rigid placement (``placement=False``: the seed face
+                     stays as in V); ``forward()`` gives positions, ``integrability()`` the residuals
 DiscreteGeodesic     learnable inner shapes of a path (or a batch of paths); ``solve()`` runs KKT-Newton in place
 GeodesicPath         :func:`geodesic_path` as a module (``nn.Sequential``-friendly: input ``(..., 2, n_vertices, 3)``)
 
@@ -19,6 +20,11 @@ geodesic_path        NRIC ``(..., K + 1, 2E)`` of the time-discrete geodesic bet
                      B and the energy parameters by implicit differentiation of the KKT conditions
 admissible_lengths   the smooth map from unconstrained parameters to valid edge lengths (with ``length_box``,
                      ``length_parameters``)
+
+Bending weight: ``bending_weight=None`` (the default of ``geodesic_path``, ``GeodesicPath``, ``DiscreteGeodesic``
+and ``ShellEnergyModule``) is :func:`nric.interpolate`'s, resolved by :func:`nric.regime.resolve_bending_weight`
+from the end shapes (``ShellEnergyModule``: from its ``reference=`` shape or pair, an error without one);
+``bending_ratio=`` gives it in scale-free form.
 
 Implementation modules: :mod:`.modules`, :mod:`.decoder`, :mod:`.geodesic`, :mod:`.admissible` and
 :mod:`.implicit` (implicit differentiation of stationary points to any order, shared by the least-squares
