@@ -12,6 +12,9 @@ Energies
     :func:`shell_energy`, :class:`ShellEnergy`
 Interpolation
     :func:`interpolate` (returns an :class:`InterpolationResult`), :func:`path_energy`, :func:`bending_ratio`
+Shape spaces
+    :class:`ShapeSpace` (one per connectivity: topology, energies, constraints and solver set-up reused across
+    calls; ``ShapeSpace(F).interpolate(A, B, n_steps)``)
 Errors and warnings
     the classes of :mod:`nric.errors`
 """
@@ -26,6 +29,7 @@ _LAZY = {
     "shell_energy": "energies", "ShellEnergy": "energies",
     "interpolate": "geodesic", "InterpolationResult": "geodesic", "path_energy": "geodesic",
     "bending_ratio": "regime",
+    "ShapeSpace": "space",
 }
 
 

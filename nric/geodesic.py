@@ -29,14 +29,12 @@ import numpy as np
 import torch
 
 from .coords import to_nric
-from .errors import ConvergenceWarning, MeshValidationError, NRICError
-from .topology import Topology, check_same_connectivity
+from .errors import NRICError
+from .space import METHODS, SOLVERS, STARTS  # noqa: F401 (the option names, defined with their checks)
+from .topology import Topology
 
 __all__ = ["interpolate", "InterpolationResult", "start_path", "place_frames", "path_energy"]
 
-METHODS = ("geodesic", "linear", "nodal")
-SOLVERS = ("kkt", "augmented-lagrangian")
-STARTS = ("linear", "half", "least-squares")
 
 
 @dataclass
@@ -221,21 +219,6 @@ def path_energy(vertices, topo: Topology, *, bending_weight=1e-3, mu=1.0, lam=1.
     return float(K * w.sum()), w
 
 
-def _validate_pair(A, B, F):
-    A = np.asarray(A)
-    B = np.asarray(B)
-    for name, V in (("A", A), ("B", B)):
-        if V.ndim != 2 or V.shape[1] != 3:
-            raise MeshValidationError(f"{name}: expected vertex positions of shape (n_vertices, 3), got {V.shape}")
-        if not np.all(np.isfinite(V)):
-            bad = int(np.flatnonzero(~np.isfinite(V).all(1))[0])
-            raise MeshValidationError(f"{name}: coordinates must be finite, vertex {bad} is {V[bad].tolist()}")
-    if len(A) != len(B):
-        check_same_connectivity(F, F, len(A), len(B))
-    topo = Topology.from_faces(F, len(A), name="F")
-    return np.asarray(A, np.float64), np.asarray(B, np.float64), topo
-
-
 # ---------------------------------------------------------------------------------------------- main entry
 def interpolate(
     A,
@@ -261,6 +244,9 @@ def interpolate(
     isometric: bool = False,
 ) -> InterpolationResult:
     """Interpolate mesh A to mesh B (same faces ``F``) by ``n_steps`` segments.
+
+    ``ShapeSpace(F).interpolate(A, B, n_steps, ...)`` (:class:`nric.space.ShapeSpace`): make the space once to
+    interpolate several pairs of one connectivity, and the later calls of one pattern skip the set-up.
 
     Parameters
     ----------
@@ -314,276 +300,19 @@ def interpolate(
     Returns
     -------
     InterpolationResult
+        ``wall_time_s["setup"]`` includes making the space (topology) and the set-up of the problem
+        (structures, fill-reducing ordering, symbolic analysis).
     """
-    from .energies import ShellEnergy
+    from .space import ShapeSpace, check_interpolate_options, check_shapes
 
     t0 = time.perf_counter()
-    if method not in METHODS:
-        raise NRICError(f"method must be one of {METHODS}, got {method!r}")
-    if solver not in SOLVERS:
-        raise NRICError(f"solver must be one of {SOLVERS}, got {solver!r}")
-    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
-        raise NRICError(f"n_steps must be an integer >= 1, got {n_steps!r}")
-    n_steps = int(n_steps)
-    if not all(np.isfinite([mu, lam])) or mu <= 0 or lam < 0:
-        raise NRICError(f"need finite mu > 0, lam >= 0; got {mu}, {lam}")
-    if max_time is not None and not (np.isfinite(max_time) and max_time > 0):
-        raise NRICError(f"max_time must be a positive number of seconds, got {max_time!r}")
-    if tol is not None and not (np.isfinite(tol) and tol > 0):
-        raise NRICError(f"tol must be a positive number, got {tol!r}")
-    if max_iter is not None and (isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1):
-        raise NRICError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-    start_frames = None
-    if isinstance(start, str):
-        if start not in STARTS:
-            raise NRICError(f"start must be one of {STARTS} or an array of frames, got {start!r}")
-    else:
-        try:
-            start_frames = np.asarray(start, np.float64)
-        except (TypeError, ValueError):
-            raise NRICError(f"start: expected {STARTS} or an array of frames, got {start!r}") from None
-        if start_frames.shape != (n_steps + 1, np.shape(A)[0], 3) or not np.all(np.isfinite(start_frames)):
-            raise NRICError(f"start: expected {STARTS} or finite frames of shape {(n_steps + 1, np.shape(A)[0], 3)}, "
-                             f"got an array of shape {start_frames.shape}")
-        start = "frames"
-    if start_frames is not None and method == "linear":
-        raise NRICError("start frames apply to method='geodesic' or 'nodal'; method='linear' has no start")
-    if isometric and method != "geodesic":
-        raise NRICError(f"isometric=True applies to method='geodesic' only, got method={method!r}")
-    if method != "geodesic" and solver != "kkt":
-        warnings.warn(f"interpolate: solver={solver!r} applies to method='geodesic' only; method={method!r} "
-                      "uses Newton's method", UserWarning, stacklevel=2)
-    A, B, topo = _validate_pair(A, B, F)
-    from .regime import VALIDATED_BENDING_RATIOS, bending_ratio as ratio_of, resolve_bending_weight
-
-    for name, value in (("bending_weight", bending_weight), ("bending_ratio", bending_ratio)):
-        if isinstance(value, bool):
-            raise NRICError(f"{name} must be a number, got {value!r}")
-    bending_weight, weight_source = resolve_bending_weight(A, B, topo.edges, bending_weight, bending_ratio)
-    ratio = ratio_of(bending_weight, A, topo.edges)
-    lo, hi = VALIDATED_BENDING_RATIOS
-    if bending_weight > 0 and not lo <= ratio <= hi:
-        regime = ("membrane-dominated: the dihedral angles are fixed by integrability alone" if ratio < lo else
-                  "bending-dominated: the inner shapes may collapse triangles to lower the bending energy")
-        warnings.warn(f"interpolate: bending ratio {ratio:.3g} (bending_weight {bending_weight:.3g} / mean edge "
-                      f"length^2) is outside [{lo:g}, {hi:g}], {regime}", UserWarning, stacklevel=2)
-    settings = {"start": start, "bending_weight": bending_weight, "bending_weight_source": weight_source,
-                "bending_ratio": ratio, "mu": mu, "lambda": lam, "tol": tol, "max_iter": max_iter,
-                "max_time": max_time, "skip": bool(skip), "skip_tol": skip_tol, "isometric": bool(isometric)}
-    energy = ShellEnergy(topo, bending_weight=bending_weight, mu=mu, lam=lam)
-    zA, zB = to_nric(A, topo), to_nric(B, topo)
-    callback = None if progress is None else (lambda it, x, info: progress(info))
-    sres2 = None  # the refinement in positions, for meshes that are not simply connected
-
-    if method == "linear":
-        Z = start_path(zA, zB, n_steps, "linear")
-        t_setup = time.perf_counter()
-        t_opt = t_setup
-        frames, rec_ok = _reconstruct_path(Z, topo, A, B, force_lsq=True)
-        t_rec = time.perf_counter()
-        success, message, iters, nfac, solver_name, sres = rec_ok, (
-            "linear blend reconstructed by least squares" if rec_ok else
-            "least-squares reconstruction did not converge for some blends"), 0, 0, None, None
-        Z_report = Z  # the blend itself, so its integrability violation is reported
-    elif method == "geodesic":
-        from .integrability import Integrability
-        from .path import NRICPathProblem
-
-        scale = float(max(np.abs(A).max(initial=0.0), np.abs(B).max(initial=0.0)))
-        free, constraints, skip_note = _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, scale)
-        problem = NRICPathProblem(topo, energy, zA, zB, n_steps, constraints, free=free, z_held=zA)
-        Z0 = to_nric(start_frames, topo) if start_frames is not None else \
-            start_path(zA, zB, n_steps, start, topo=topo, V_start=A)
-        x0 = problem.x_from_path(Z0)
-        t_setup = time.perf_counter()
-        if problem.n == 0 or skip_note:
-            sres = None
-            # Nothing to solve: every inner shape is the common NRIC (a given start path is not the answer).
-            x = problem.x_from_path(start_path(zA, zB, n_steps, "linear")) if skip_note else x0
-            success, iters, nfac = True, 0, 0
-            message = skip_note or "no inner shapes (n_steps = 1)"
-        else:
-            # On annuli and tori the NRIC path is only the start of the refinement in positions below: a
-            # looser tolerance there is enough (the refinement decides the accuracy).
-            start_only = not topo.simply_connected
-            sres = _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time,
-                               start_only=start_only)
-            x = sres.x
-            success, message = sres.success, sres.message
-            iters, nfac = sres.stats.n_iterations, sres.stats.n_factorizations
-        Z = problem.path(x).numpy()
-        t_opt = time.perf_counter()
-        solver_name = solver
-        if topo.simply_connected:
-            frames, rec_ok = _reconstruct_path(Z, topo, A, B)
-            Z_report = Z
-            if not rec_ok:
-                success = False
-                message += "; some shapes could not be reconstructed exactly"
-        else:
-            # Vertex integrability does not make NRIC a mesh's on annuli or tori (the holonomy around their
-            # loops is free), so the NRIC geodesic is only a start: reconstruct it by least squares and finish
-            # with the nodal solver, which is exact for every topology and converges fast from there.
-            from .nodal_path import solve_nodal_geodesic
-
-            warnings.warn("interpolate: the mesh is not simply connected (genus "
-                          f"{topo.genus}, {topo.n_boundary_loops} boundary loops); the NRIC geodesic is refined "
-                          "in vertex positions", UserWarning, stacklevel=2)
-            start_frames, _ = _reconstruct_path(Z, topo, A, B, force_lsq=True)
-            left = None if max_time is None else max(max_time - (time.perf_counter() - t_setup), 1.0)
-            frames_raw, sres2 = solve_nodal_geodesic(topo, A, B, n_steps, bending_weight=bending_weight, mu=mu,
-                                                     lam=lam, tol=tol, max_iter=max_iter, spd_backend=spd_backend,
-                                                     callback=callback, start=start_frames, max_time=left)
-            frames, rec_ok = place_frames(frames_raw, A, B, topo), True
-            Z_report = to_nric(frames, topo)
-            success = sres2.success  # the refinement is the answer; the NRIC phase only started it
-            message = f"NRIC: {message}; refined in positions (not simply connected): {sres2.message}"
-            iters += sres2.stats.n_iterations
-            nfac += sres2.stats.n_factorizations
-            solver_name = f"{solver}+nodal"
-        t_rec = time.perf_counter()
-    else:  # nodal
-        from .nodal_path import solve_nodal_geodesic
-
-        if start == "frames":
-            start_positions = start_frames
-        elif start == "linear":  # the classical start: linear blend of positions
-            start_positions = None
-        elif start == "half":
-            start_positions = np.repeat(B[None], n_steps + 1, axis=0)
-            start_positions[: 1 + (n_steps - 1) // 2] = A
-        elif start == "least-squares":  # the linear NRIC blend, reconstructed: keeps rotations intact
-            start_positions, _ = _reconstruct_path(start_path(zA, zB, n_steps, "linear"), topo, A, B,
-                                                   force_lsq=True)
-        else:
-            raise NRICError(f"start must be one of {STARTS}, got {start!r}")
-        t_setup = time.perf_counter()
-        frames_raw, sres = solve_nodal_geodesic(topo, A, B, n_steps, bending_weight=bending_weight, mu=mu,
-                                                lam=lam, tol=tol, max_iter=max_iter, spd_backend=spd_backend,
-                                                callback=callback, start=start_positions, max_time=max_time)
-        t_opt = time.perf_counter()
-        frames = place_frames(frames_raw, A, B, topo)
-        t_rec = time.perf_counter()
-        success, message = sres.success, sres.message
-        iters, nfac = sres.stats.n_iterations, sres.stats.n_factorizations
-        solver_name = "newton"
-        Z_report = to_nric(frames, topo)
-
-    # Energies from the output meshes, so what is reported is what was written.
-    Zf = torch.from_numpy(to_nric(frames, topo))
-    with torch.no_grad():
-        w = energy.value(Zf[:-1], Zf[1:], check=False).numpy()
-        parts = energy.terms(Zf[:-1], Zf[1:], check=False)
-    if not np.all(np.isfinite(w)):
-        bad = int(np.flatnonzero(~np.isfinite(w))[0])
-        success = False
-        message += (f"; the energy of the written frames is not finite (step {bad} -> {bad + 1}: a triangle "
-                    "collapsed or turned over)")
-    history = [] if sres is None else list(sres.stats.history)
-    if sres2 is not None:
-        offset = history[-1]["iteration"] + 1 if history else 0
-        history += [dict(h, iteration=h["iteration"] + offset) for h in sres2.stats.history]
-    from .integrability import Integrability
-
-    G = Integrability(topo).values(torch.from_numpy(np.ascontiguousarray(Z_report[1:-1]))).numpy() \
-        if n_steps > 1 else np.zeros(0)
-    max_violation = float(np.abs(G).max(initial=0.0))
-    t_end = time.perf_counter()
-    if not success:
-        warnings.warn(f"interpolate: {message}", ConvergenceWarning, stacklevel=2)
-    return InterpolationResult(
-        vertices=frames,
-        faces=topo.faces.copy(),
-        z=np.asarray(Z_report),
-        method=method,
-        solver=solver_name,
-        n_steps=n_steps,
-        path_energy=float(n_steps * w.sum()),
-        step_energies=w,
-        max_integrability_violation=max_violation,
-        success=bool(success),
-        message=message,
-        iterations=int(iters),
-        n_factorizations=int(nfac),
-        wall_time_s={"setup": t_setup - t0, "optimisation": t_opt - t_setup, "reconstruction": t_rec - t_opt,
-                     "total": t_end - t0},
-        settings=settings,
-        solver_result=sres,
-        step_energies_membrane=parts["membrane"].numpy(),
-        step_energies_bending=parts["bending"].numpy(),
-        history=history,
-    )
-
-
-def _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, coordinate_scale=None):
-    """``(free, constraints, note)`` of the NRIC path problem: which entries are solved for, the conditions
-    that remain, and a message if nothing needs solving (``free`` None means all)."""
-    from .integrability import Integrability
-    from .path import free_indices
-    from .region import DEFAULT_RINGS, region_of_change
-
-    E = topo.n_edges
-    if isometric:
-        if not topo.simply_connected:
-            raise NRICError("isometric=True needs a simply connected mesh (its result is exact only there; on "
-                            f"this mesh, genus {topo.genus} with {topo.n_boundary_loops} boundary loops, the "
-                            "refinement in positions would change the lengths)")
-        gap = float(np.max(np.abs(zA[:E] - zB[:E]) / np.maximum(zA[:E], zB[:E])))
-        if gap > 1e-6:
-            raise NRICError(f"isometric=True needs ends with equal edge lengths (to 1e-6 relative); they differ by "
-                             f"up to {gap:.3g} relative")
-        return free_indices(topo, lengths=False), Integrability(topo), None
-    if not skip:
-        return None, Integrability(topo), None
-    region = region_of_change(topo, zA, zB, rings=DEFAULT_RINGS if skip_rings is None else skip_rings,
-                              skip_tol=skip_tol, coordinate_scale=coordinate_scale)
-    settings["region"] = region.summary()
-    if region.n_changed_edges == 0:
-        if skip_tol is None:
-            note = ("the ends have the same NRIC (equal, or a rigid motion apart): every inner shape is the "
-                    "same, nothing to solve")
-        else:
-            note = (f"every edge of A and B agrees within skip_tol={skip_tol:g}: the inner shapes are held at A's "
-                    "NRIC, not solved for (a smaller skip_tol, or skip=False, solves)")
-        return None, Integrability(topo), note
-    if region.n_free_edges > _REGION_WORTH * E:
-        return None, Integrability(topo), None
-    settings["region"]["held"] = True
-    return (free_indices(topo, edges=region.free_edges),
-            Integrability(topo, vertices=region.constrained_vertices), None)
-
-
-# Restricted solves only while the free part is at most this fraction of the edges (else the full problem: the
-# energy and reconstruction cost of the whole mesh is paid either way, so a large free part saves little).
-_REGION_WORTH = 0.5
-
-
-def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time=None, start_only=False):
-    """The solve of the NRIC path problem. A numerical failure mid-solve ends it inside the solver, at its best
-    iterate with the statistics and history so far; only one before the first iterate (the start's own
-    evaluation) gets here, and returns the start. Anything else (ZeroDivisionError, IndexError, an
-    NRICInternalError) is a bug and propagates."""
-    from .optim.problem import NUMERICAL_ERRORS, failed_result
-
-    try:
-        return _run_solver_unguarded(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time,
-                                     start_only)
-    except NUMERICAL_ERRORS as exc:
-        return failed_result(x0, problem.objective(x0, 0), problem.m, exc)
-
-
-def _run_solver_unguarded(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time, start_only):
-    from .optim import augmented_lagrangian, kkt_newton
-
-    run, iteration_limit = ((kkt_newton, "max_iter") if solver == "kkt" else (augmented_lagrangian, "max_outer"))
-    kwargs = {"max_time": max_time}
-    if start_only:
-        kwargs.update(tol_constraint=1e-8, tol_optimality=1e-5)
-    if tol is not None:
-        kwargs["tol_optimality"] = tol
-    if max_iter is not None:
-        kwargs[iteration_limit] = max_iter
-    return run(problem, x0, spd_backend=spd_backend, callback=callback, warn=False, **kwargs)
+    options = {"method": method, "solver": solver, "start": start, "bending_weight": bending_weight,
+               "bending_ratio": bending_ratio, "mu": mu, "lam": lam, "tol": tol, "max_iter": max_iter,
+               "max_time": max_time, "skip_tol": skip_tol, "skip_rings": skip_rings, "isometric": isometric}
+    check_interpolate_options(n_steps, **options)  # before the meshes: the first error is the options'
+    A, B = check_shapes(A, B)
+    space = ShapeSpace(F, n_vertices=len(A), mu=mu, lam=lam, spd_backend=spd_backend)
+    return space.interpolate(A, B, n_steps, progress=progress, skip=skip, _t0=t0, **options)
 
 
 def _reconstruct_path(Z, topo, A, B, force_lsq=False, integrable_tol=1e-8):

@@ -257,17 +257,8 @@ class SPDSolver:
             if data is None or sym is None:
                 keys = base if data is not None else (
                     _csc_keys(lower) if base is None else np.union1d(base, _csc_keys(lower)))
-                cols, rows = np.divmod(keys, n)
-                pattern = sp.csc_matrix((np.zeros(len(keys)), (rows, cols)), shape=(n, n))
-                pattern.sort_indices()
                 data = self._embed(lower, keys)
-                S = cvxopt.spmatrix(data, pattern.indices.astype(np.int64), cols, (n, n))
-                with _cvxopt_defaults(cholmod):
-                    if self.ordering is not None and len(self.ordering) == n:
-                        F = cholmod.symbolic(S, p=cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i"))
-                    else:
-                        F = cholmod.symbolic(S)
-                self._symbolic = sym = (n, pattern.indptr, pattern.indices, S, F, keys)
+                sym = self._analyse_keys(keys, n, data)
         S, F = sym[3], sym[4]
         S.V = cvxopt.matrix(np.asarray(data, np.float64))
         try:
@@ -276,6 +267,33 @@ class SPDSolver:
         except ArithmeticError as exc:
             raise NotPositiveDefiniteError(f"CHOLMOD: not positive definite (column {exc})") from None
         return _CvxoptFactor(F)
+
+    def analyse(self) -> None:
+        """The symbolic analysis of the expected pattern (:meth:`expect_pattern`) now, so that the first
+        factorisation does only numeric work (cvxopt; the other backends have nothing to do ahead)."""
+        if self.backend != "cvxopt" or self._expected is None:
+            return
+        n = self._expected.shape[0]
+        if self._symbolic is None or self._symbolic[0] != n:
+            keys = _csc_keys(self._expected)
+            self._analyse_keys(keys, n, np.zeros(len(keys)))
+
+    def _analyse_keys(self, keys, n, data):
+        """CHOLMOD's symbolic factor of the lower-triangle pattern with sorted entry keys ``keys``."""
+        import cvxopt
+        from cvxopt import cholmod
+
+        cols, rows = np.divmod(keys, n)
+        pattern = sp.csc_matrix((np.zeros(len(keys)), (rows, cols)), shape=(n, n))
+        pattern.sort_indices()
+        S = cvxopt.spmatrix(data, pattern.indices.astype(np.int64), cols, (n, n))
+        with _cvxopt_defaults(cholmod):
+            if self.ordering is not None and len(self.ordering) == n:
+                F = cholmod.symbolic(S, p=cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i"))
+            else:
+                F = cholmod.symbolic(S)
+        self._symbolic = (n, pattern.indptr, pattern.indices, S, F, keys)
+        return self._symbolic
 
     def _embed(self, lower, keys):
         """Values of ``lower`` (csc, sorted) scattered into the pattern with sorted entry keys ``keys`` (see

@@ -40,7 +40,7 @@ from ..linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_orde
 from .newton import _VALUE_NOISE
 from .problem import NUMERICAL_ERRORS, SolverResult, SolverStats
 
-__all__ = ["kkt_newton"]
+__all__ = ["kkt_newton", "analyse_kkt"]
 
 _MULTIPLIER_DAMPING = 1e-4  # relative to the mean diagonal of J J^T, see _MultiplierProjector
 _ROUNDING = 16 * np.finfo(np.float64).eps  # relative size of a predicted change that rounding can hide
@@ -62,6 +62,7 @@ def kkt_newton(
     fallback: bool = True,
     callback=None,
     warn: bool = True,
+    spd: SPDSolver | None = None,
 ) -> SolverResult:
     """Solve ``min f(x) s.t. c(x) = 0`` by Newton steps on the KKT system (see the module docstring).
 
@@ -94,6 +95,10 @@ def kkt_newton(
         several iterations above the precision floor), continue from the best iterate with the augmented
         Lagrangian method (default); otherwise stop there with ``success=False``.
     callback : callable(iteration, x, info_dict), optional
+    spd : SPDSolver, optional
+        The factorisation of the KKT matrices to use (instead of a new one of ``spd_backend``): one prepared by
+        :func:`analyse_kkt` for this problem's pattern keeps its ordering and symbolic analysis, so a solve
+        with it skips them. Its factorisation counter restarts at 0. One solve at a time per solver.
 
     Returns
     -------
@@ -105,7 +110,9 @@ def kkt_newton(
     """
     x = np.array(x0, dtype=np.float64)
     stats = SolverStats()
-    spd = SPDSolver(spd_backend)
+    if spd is None:
+        spd = SPDSolver(spd_backend)
+    spd.n_factorizations = 0  # this solve's count (a reused solver has counted earlier ones)
     stats.spd_backend = spd.backend
     m = problem.m
     t_start = time.perf_counter()
@@ -208,13 +215,7 @@ def kkt_newton(
             if system is None or not system.matches(H, HC, Jm):
                 system = _AugmentedSystem(H, HC, Jm)
                 if spd.ordering is None:
-                    # METIS on the quotient graph of the problem's groups (the length and angle of one edge in one
-                    # shape) is cheaper to compute; on the full graph it gives the factor with less fill, which pays
-                    # from about 2e4 unknowns on (finger K = 8: 95 -> 65 s; plate121 K = 14: 0.88 -> 1.12 s).
-                    groups = getattr(problem, "dof_groups", None) if len(x) < _FULL_ORDERING_SIZE else None
-                    pattern = system.pattern(H, HC, Jm)
-                    spd.ordering = nested_dissection_order(pattern, groups)
-                    spd.expect_pattern(pattern)
+                    analyse_kkt(problem, H, HC, Jm, spd, analyse=False)
             system.new_iterate(Jm)
             accepted, newton = None, None
             for attempt in range(1 + _MAX_RECOVERY):
@@ -355,6 +356,24 @@ _STALL_WINDOW = 8  # iterations without progress (beyond rounding) before the it
 _MAX_RECOVERY = 3  # larger shifts tried after a failed line search before other remedies
 _FULL_ORDERING_SIZE = 20000  # unknowns from which METIS orders every unknown rather than groups of them
 _WATCHDOG = 4  # full Newton steps allowed before the merit must have fallen below the saved point
+
+
+def analyse_kkt(problem, H, HC, J, spd: SPDSolver, analyse: bool = True) -> SPDSolver:
+    """Prepare ``spd`` for the KKT matrices ``M = H - HC + rho J^T J + shift I`` of ``problem``: the
+    fill-reducing ordering and the expected pattern, as :func:`kkt_newton` makes them at its first iteration,
+    and (``analyse``) the symbolic analysis. ``H``, ``HC``, ``J``: the structures (values do not matter;
+    ``HC``, ``J`` None without constraints). Returns ``spd``."""
+    system = _AugmentedSystem(H, HC, J)
+    # METIS on the quotient graph of the problem's groups (the length and angle of one edge in one shape) is
+    # cheaper to compute; on the full graph it gives the factor with less fill, which pays from about 2e4
+    # unknowns on (finger K = 8: 95 -> 65 s; plate121 K = 14: 0.88 -> 1.12 s).
+    groups = getattr(problem, "dof_groups", None) if H.shape[0] < _FULL_ORDERING_SIZE else None
+    pattern = system.pattern(H, HC, J)
+    spd.ordering = nested_dissection_order(pattern, groups)
+    spd.expect_pattern(pattern)
+    if analyse:
+        spd.analyse()
+    return spd
 
 
 def _kkt_residuals(state, m, lam):
