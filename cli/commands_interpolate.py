@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import shutil
 import sys
 import tempfile
@@ -180,25 +181,45 @@ def _check_output_folder(out: Path, inputs, force: bool) -> None:
                 raise UserError(f"--out {out}: refusing to replace a folder that holds the input {path}")
 
 
+# The library's argument names and the flags that set them: the library checks the options (once, in
+# nric.space.check_interpolate_options; every message begins with the argument's name), the CLI names the flag.
+_FLAGS = {"n_steps": "--steps", "method": "--method", "solver": "--solver", "start": "--start",
+          "bending_weight": "--bending-weight", "bending_ratio": "--bending-ratio", "mu": "--mu", "lam": "--lambda",
+          "tol": "--tol", "max_iter": "--max-iter", "max_time": "--max-time", "skip_tol": "--skip-tol",
+          "skip_rings": "--skip-rings", "isometric": "--isometric"}
+
+
+def flag_message(message: str) -> str:
+    """A library message about an argument, with the argument's name (where it begins the message) replaced by
+    its flag: ``"max_time must be ..."`` -> ``"--max-time must be ..."``."""
+    name = re.match(r"[a-z_]+", message)
+    if name is None or name.group(0) not in _FLAGS:
+        return message
+    return _FLAGS[name.group(0)] + message[name.end():]
+
+
+def _options(args) -> dict:
+    """The options of :func:`nric.interpolate` that the flags give."""
+    return {"method": args.method, "solver": _SOLVERS[args.solver], "start": args.start,
+            "bending_weight": args.bending_weight, "bending_ratio": args.bending_ratio, "mu": args.mu,
+            "lam": args.lam, "tol": args.tol, "max_iter": args.max_iter, "max_time": args.max_time,
+            "skip_tol": args.skip_tol, "skip_rings": args.skip_rings, "isometric": args.isometric}
+
+
 def handle_interpolate(args) -> int:
+    # The CLI's own limit (frames are files), then the library's checks of the options, before any file is read.
     if not 1 <= args.steps <= 10000:
         raise UserError(f"--steps must be between 1 and 10000, got {args.steps}")
-    for flag, value in (("--bending-weight", args.bending_weight), ("--bending-ratio", args.bending_ratio),
-                        ("--degenerate-tol", args.degenerate_tol)):
-        if value is not None and not (math.isfinite(value) and value >= 0):
-            raise UserError(f"{flag} must be a finite number >= 0, got {value}")
-    if not (math.isfinite(args.mu) and math.isfinite(args.lam)) or args.mu <= 0 or args.lam < 0:
-        raise UserError(f"need finite --mu > 0 and --lambda >= 0; got {args.mu}, {args.lam}")
-    if args.max_time is not None and not (math.isfinite(args.max_time) and args.max_time > 0):
-        raise UserError(f"--max-time must be a positive number of seconds, got {args.max_time}")
-    if args.skip_tol is not None and not (math.isfinite(args.skip_tol) and args.skip_tol >= 0):
-        raise UserError(f"--skip-tol must be a finite number >= 0, got {args.skip_tol}")
-    if args.skip_rings is not None and args.skip_rings < 0:
-        raise UserError(f"--skip-rings must be >= 0, got {args.skip_rings}")
-    if args.tol is not None and not (math.isfinite(args.tol) and args.tol > 0):
-        raise UserError(f"--tol must be a positive number, got {args.tol}")
-    if args.max_iter is not None and args.max_iter < 1:
-        raise UserError(f"--max-iter must be at least 1, got {args.max_iter}")
+    if args.degenerate_tol is not None and not (math.isfinite(args.degenerate_tol) and args.degenerate_tol >= 0):
+        raise UserError(f"--degenerate-tol must be a finite number >= 0, got {args.degenerate_tol}")
+    from nric.errors import NRICError
+    from nric.space import check_interpolate_options
+
+    options = _options(args)
+    try:
+        check_interpolate_options(args.steps, **options)
+    except NRICError as exc:
+        raise UserError(flag_message(str(exc))) from None
     inputs = [args.mesh_a, args.mesh_b]
     _check_output_folder(args.out, inputs, args.force)
     configure_torch_threads()
@@ -217,17 +238,18 @@ def handle_interpolate(args) -> int:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         check_output_path(args.report, inputs=inputs)
 
-    solver = _SOLVERS[args.solver]
-    label = args.method if args.method != "geodesic" else f"geodesic/{solver}"
+    label = args.method if args.method != "geodesic" else f"geodesic/{options['solver']}"
     progress = _Progress(not args.no_progress and log.getEffectiveLevel() <= logging.INFO, label)
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            result = interpolate(A, B, F_a, args.steps, method=args.method, solver=solver, start=start,
-                                 bending_weight=args.bending_weight, bending_ratio=args.bending_ratio, mu=args.mu,
-                                 lam=args.lam, tol=args.tol, max_iter=args.max_iter, max_time=args.max_time,
-                                 progress=progress, skip=not args.full, skip_tol=args.skip_tol,
-                                 skip_rings=args.skip_rings, isometric=args.isometric)
+            result = interpolate(A, B, F_a, args.steps, **dict(options, start=start), progress=progress,
+                                 skip=not args.full)
+    except NRICError as exc:  # options that only the meshes rule out (--isometric on ends of other lengths)
+        message = flag_message(str(exc))
+        if message == str(exc):
+            raise
+        raise UserError(message) from None
     finally:
         progress.close()
     for w in caught:  # the failure is reported below; other warnings go to the log

@@ -1,6 +1,6 @@
 """A differentiable time-discrete geodesic: ``geodesic_path(A, B, F, n_steps) -> Z`` with gradients in A and B.
 
-The forward pass is the library's solver: :class:`nric.path.NRICPathProblem` (path energy
+The forward pass is the library's solver on a :class:`nric.ShapeSpace`: its :class:`nric.path.NRICPathProblem` (path energy
 ``E = K sum_s W[z_s, z_{s+1}]`` over the free NRIC entries ``x`` of the ``K - 1`` inner shapes, integrability
 ``c(x) = G(z_k) = 0`` of each) solved by :func:`nric.optim.kkt_newton`, which returns ``x*`` and the multipliers
 ``lam*`` of ``L = E - lam . c``. The ends ``z_0 = Z(A)`` and ``z_K = Z(B)`` enter ``E`` through the first and last
@@ -44,9 +44,8 @@ from torch import nn
 from ..coords import nric_map
 from ..energies import ShellEnergy
 from ..errors import ConvergenceWarning
-from ..integrability import Integrability
 from ..linalg import NotPositiveDefiniteError, SPDSolver
-from ..path import NRICPathProblem, free_indices
+from ..path import free_indices
 from ..topology import as_topology as _as_topology
 from .implicit import StationaryProblem, stationary_point
 
@@ -97,15 +96,16 @@ class _PathEnergy:
 class _GeodesicKKT(StationaryProblem):
     """The KKT point ``y = (x, lam)`` of one path problem; ``params = (z_start, z_end, *tensor weights)``."""
 
-    def __init__(self, topo, energy: _PathEnergy, n_steps, start, solver_options, rho_ratio, spd_backend):
-        self.topo = topo
+    def __init__(self, space, energy: _PathEnergy, n_steps, start, solver_options, rho_ratio, spd_backend):
+        self.space = _as_space(space)  # a ShapeSpace (its set-up reused), or a topology
+        self.topo = topo = self.space.topo
         self.energy = energy
         self.K = n_steps
         self.start = start
         self.solver_options = solver_options
         self.rho_ratio = rho_ratio
         self.spd_backend = spd_backend
-        self.constraints_op = Integrability(topo)
+        self.constraints_op = self.space.constraints()
         E = topo.n_edges
         free = free_indices(topo)
         self.n_free = len(free)
@@ -152,11 +152,12 @@ class _GeodesicKKT(StationaryProblem):
     # ------------------------------------------------------------------ numerics (float64, CPU)
     def solve_point(self, params):
         from ..geodesic import start_path
-        from ..optim import kkt_newton
 
         z_start = params[0].detach().cpu().double().numpy()
         z_end = params[1].detach().cpu().double().numpy()
-        problem = NRICPathProblem(self.topo, self.energy.solver_energy, z_start, z_end, self.K, self.constraints_op)
+        solver_energy = self.energy.solver_energy
+        problem = self.space.path_problem(z_start, z_end, self.K, bending_weight=solver_energy.bending_weight,
+                                          mu=solver_energy.mu, lam=solver_energy.lam)
         if isinstance(self.start, str):
             Z0 = start_path(z_start, z_end, self.K, self.start)
             x0 = problem.x_from_path(Z0)
@@ -164,7 +165,7 @@ class _GeodesicKKT(StationaryProblem):
             x0 = problem.x_from_path(np.asarray(self.start, np.float64))
         options = {"tol_constraint": 1e-13, "tol_optimality": 1e-11, "max_iter": 100, "warn": False}
         options.update(self.solver_options)
-        result = kkt_newton(problem, x0, **options)
+        result = self.space.kkt_newton(problem, x0, **options)
         self.problem, self.result = problem, result
         # The multipliers the backward uses: least squares for grad E = J^T lam at the solution (regularised
         # normal equations, minimum norm along redundant rows). The solver's own estimate can lag behind x
@@ -261,6 +262,13 @@ class _GeodesicKKT(StationaryProblem):
         return torch.from_numpy(np.concatenate([u, v])).to(rhs.dtype)
 
 
+def _as_space(F, n_vertices=None):
+    """``F`` itself if it is a :class:`nric.ShapeSpace`, else the space of a topology or faces."""
+    from ..space import ShapeSpace
+
+    return F if isinstance(F, ShapeSpace) else ShapeSpace(_as_topology(F, n_vertices))
+
+
 def pair_bending_weight(A, B, topo, bending_weight=None, bending_ratio=None):
     """The bending weight of the pair ``(A, B)`` (tensors ``(n_vertices, 3)``), by
     :func:`nric.regime.resolve_bending_weight`, the resolution :func:`nric.geodesic.interpolate` uses.
@@ -287,15 +295,16 @@ def pair_bending_weight(A, B, topo, bending_weight=None, bending_ratio=None):
     return _energy_parameter(weight, "bending_weight")
 
 
-def _geodesic_one(A, B, topo, n_steps, energy_weights, start, solver_options, rho_ratio, spd_backend):
+def _geodesic_one(A, B, space, n_steps, energy_weights, start, solver_options, rho_ratio, spd_backend):
     dtype, device = A.dtype, A.device
+    topo = space.topo
     to64 = lambda t: t.to(device="cpu", dtype=torch.float64)  # noqa: E731
     z_start = nric_map(to64(A), topo)
     z_end = nric_map(to64(B), topo)
     bending_weight, bending_ratio, mu, lam = energy_weights
     energy_weights = (pair_bending_weight(A, B, topo, bending_weight, bending_ratio), mu, lam)
     energy = _PathEnergy(topo, *energy_weights)
-    problem = _GeodesicKKT(topo, energy, n_steps, start, solver_options, rho_ratio, spd_backend)
+    problem = _GeodesicKKT(space, energy, n_steps, start, solver_options, rho_ratio, spd_backend)
     tensor_weights = tuple(w for w in energy_weights if isinstance(w, torch.Tensor))
     y = stationary_point(problem, (z_start, z_end, *tensor_weights))
     x, _ = problem.split(y)
@@ -312,7 +321,8 @@ def geodesic_path(A, B, F, n_steps: int, *, bending_weight=None, mu=1.0, lam=1.0
     ----------
     A, B : (..., n_vertices, 3) float tensors
         End shapes (the same batch shape; one solve per batch item). Any dtype and device.
-    F : (n_faces, 3) int array or Topology
+    F : (n_faces, 3) int array, Topology or ShapeSpace
+        A :class:`nric.ShapeSpace` keeps the solver's set-up (ordering, symbolic analysis) for the next call.
     n_steps : int
         ``K >= 2`` segments.
     bending_weight, mu, lam : float or one-element tensor
@@ -356,7 +366,8 @@ def geodesic_path(A, B, F, n_steps: int, *, bending_weight=None, mu=1.0, lam=1.0
     if A.shape != B.shape or A.ndim < 2 or A.shape[-1] != 3:
         raise ValueError(f"A, B: expected equal shapes (..., n_vertices, 3), got {tuple(A.shape)} and "
                          f"{tuple(B.shape)}")
-    topo = _as_topology(F, A.shape[-2])
+    space = _as_space(F, A.shape[-2])
+    topo = space.topo
     if topo.n_vertices != A.shape[-2]:
         raise ValueError(f"A: expected {topo.n_vertices} vertices (from F), got {A.shape[-2]}")
     mu, lam = _energy_parameter(mu, "mu"), _energy_parameter(lam, "lam")
@@ -367,7 +378,7 @@ def geodesic_path(A, B, F, n_steps: int, *, bending_weight=None, mu=1.0, lam=1.0
     A_flat, B_flat = A.reshape(-1, *A.shape[-2:]), B.reshape(-1, *B.shape[-2:])
     paths, infos = [], []
     for k in range(A_flat.shape[0]):  # loop over pairs: one solve each
-        Z, problem = _geodesic_one(A_flat[k], B_flat[k], topo, int(n_steps), weights, start, solver_options,
+        Z, problem = _geodesic_one(A_flat[k], B_flat[k], space, int(n_steps), weights, start, solver_options,
                                    rho_ratio, spd_backend)
         paths.append(Z)
         infos.append(problem.result)
@@ -396,7 +407,8 @@ class GeodesicPath(nn.Module):
         super().__init__()
         if int(n_steps) != n_steps or n_steps < 2:
             raise ValueError(f"n_steps: expected an integer >= 2 (a path with inner shapes), got {n_steps!r}")
-        self.topo = _as_topology(F)
+        self.space = _as_space(F)  # the solver's set-up, kept for every forward
+        self.topo = self.space.topo
         self.n_steps = int(n_steps)
         if bending_weight is not None and bending_ratio is not None:
             raise ValueError("GeodesicPath: give bending_weight or bending_ratio, not both "
@@ -411,7 +423,7 @@ class GeodesicPath(nn.Module):
                 raise ValueError(f"pair: expected a tensor of shape (..., 2, n_vertices, 3), got "
                                  f"{tuple(A.shape) if isinstance(A, torch.Tensor) else type(A).__name__}")
             A, B = A.select(-3, 0), A.select(-3, 1)
-        Z, self.last_info = geodesic_path(A, B, self.topo, self.n_steps, bending_weight=self.bending_weight,
+        Z, self.last_info = geodesic_path(A, B, self.space, self.n_steps, bending_weight=self.bending_weight,
                                           bending_ratio=self.bending_ratio, mu=self.mu, lam=self.lam,
                                           return_info=True, **self.options)
         return Z
