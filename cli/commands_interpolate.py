@@ -191,11 +191,12 @@ _FLAGS = {"n_steps": "--steps", "method": "--method", "solver": "--solver", "sta
 
 def flag_message(message: str) -> str:
     """A library message about an argument, with the argument's name (where it begins the message) replaced by
-    its flag: ``"max_time must be ..."`` -> ``"--max-time must be ..."``."""
-    name = re.match(r"[a-z_]+", message)
-    if name is None or name.group(0) not in _FLAGS:
+    its flag: ``"max_time must be ..."`` -> ``"--max-time must be ..."``, ``"isometric=True needs ..."`` ->
+    ``"--isometric needs ..."``."""
+    name = re.match(r"([a-z_]+)(=True)?", message)
+    if name is None or name.group(1) not in _FLAGS:
         return message
-    return _FLAGS[name.group(0)] + message[name.end():]
+    return _FLAGS[name.group(1)] + message[name.end():]
 
 
 def _options(args) -> dict:

@@ -231,3 +231,29 @@ def test_non_simply_connected_refinement_on_a_space():
     _same(got, want)
     assert got.solver == "kkt+nodal"
     assert torch.is_tensor(torch.zeros(1))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--max-time", "0"], "nric: error: --max-time must be a positive number of seconds"),
+    (["--skip-rings", "-1"], "nric: error: --skip-rings must be an integer >= 0"),
+    (["--skip-tol", "-1"], "nric: error: --skip-tol must be a finite number >= 0"),
+    (["--lambda", "-1"], "nric: error: --lambda must be a finite number >= 0"),
+    (["--bending-ratio", "inf"], "nric: error: --bending-ratio must be a finite number >= 0"),
+    (["--max-iter", "0"], "nric: error: --max-iter must be an integer >= 1"),
+])
+def test_cli_names_the_flag_of_a_library_check(tmp_path, capsys, argv, message):
+    """The CLI has no checks of its own for these: the library's, with the flag named."""
+    from test_cli import PLATE_A, PLATE_B, run
+
+    code, _, err = run(capsys, "interpolate", PLATE_A, PLATE_B, "--steps", 2, "--out", tmp_path / "o", *argv)
+    assert code == 2 and err.strip().splitlines() == [err.strip()] and err.startswith(message), err
+    assert not (tmp_path / "o").exists()
+
+
+def test_flag_message_leaves_other_messages_alone():
+    from conftest import import_cli
+
+    flag_message = import_cli().commands_interpolate.flag_message
+    assert flag_message("mu must be a finite number > 0, got nan") == "--mu must be a finite number > 0, got nan"
+    assert flag_message("A: coordinates must be finite") == "A: coordinates must be finite"
+    assert flag_message("isometric=True needs equal lengths") == "--isometric needs equal lengths"
