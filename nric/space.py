@@ -356,6 +356,31 @@ class ShapeSpace:
         with self.kkt_factorization(problem, backend) as spd:
             return kkt_newton(problem, x0, spd=spd, **options)
 
+    def transport(self, path, variation, **options):
+        """Carry ``variation`` (an NRIC difference ``(2 * n_edges,)`` at the path's first shape, or a shape
+        ``(n_vertices, 3)``: its tip) along ``path`` (an InterpolationResult or positions ``(K + 1, n_vertices,
+        3)``) by the pole ladder: :func:`nric.transport.transport` on this space (options ``eps``,
+        ``bending_weight``, ``bending_ratio``). Returns a :class:`nric.transport.TransportResult`."""
+        from .transport import transport
+
+        return transport(self, path, variation, **options)
+
+    def transfer(self, A, B, C, n_steps, **options):
+        """The shape that is to C what B is to A (the deformation A -> B carried to C by the pole ladder and
+        shot from C, ``n_steps`` steps each): :func:`nric.transport.transfer` on this space (options
+        ``bending_weight``, ``bending_ratio``, ``tol``, ``max_iter``). Returns a :class:`nric.transport.TransferResult`."""
+        from .transport import transfer
+
+        return transfer(self, A, B, C, n_steps, **options)
+
+    def resample(self, path, n_frames, **options):
+        """``n_frames`` shapes along a solved path, the nodes bit for bit: :func:`nric.resample.resample` on this
+        space (options ``mode`` ``"exact"`` | ``"spline"``, ``error``, ``bending_weight``, ``bending_ratio``).
+        Returns a :class:`nric.resample.ResampleResult`."""
+        from .resample import resample
+
+        return resample(self, path, n_frames, **options)
+
     # ------------------------------------------------------------------ interpolation
     def interpolate(self, A, B, n_steps: int, *, method: str = "geodesic", solver: str = "kkt",
                     start="linear", bending_weight: float | None = None, mu: float | None = None,
