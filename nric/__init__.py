@@ -15,6 +15,10 @@ Interpolation
 Shape spaces
     :class:`ShapeSpace` (one per connectivity: topology, energies, constraints and solver set-up reused across
     calls; ``ShapeSpace(F).interpolate(A, B, n_steps)``)
+Transport and resampling
+    ``ShapeSpace.transport`` (pole ladder, a :class:`TransportResult`), ``ShapeSpace.transfer`` (the analogy
+    ``A : B = C : D``, a :class:`TransferResult`), ``ShapeSpace.resample`` (many frames from a solved path, a
+    :class:`ResampleResult`); the modules :mod:`nric.transport` and :mod:`nric.resample` hold the functions
 Errors and warnings
     the classes of :mod:`nric.errors`
 """
@@ -30,6 +34,7 @@ _LAZY = {
     "interpolate": "geodesic", "InterpolationResult": "geodesic", "path_energy": "geodesic",
     "bending_ratio": "regime",
     "ShapeSpace": "space",
+    "TransportResult": "transport", "TransferResult": "transport", "ResampleResult": "resample",
 }
 
 
