@@ -381,6 +381,22 @@ class ShapeSpace:
 
         return resample(self, path, n_frames, **options)
 
+    def extrapolate(self, A, A1=None, n_steps=None, *, variation=None, **options):
+        """The discrete exponential map: shoot a geodesic from ``A`` and its second shape ``A1`` (positions), or
+        from ``A`` and an NRIC ``variation`` (first step ``z_0 + variation / n_steps``, the convention of
+        :meth:`log`): :func:`nric.calculus.extrapolate` on this space. Returns an
+        :class:`nric.calculus.ExtrapolationResult`."""
+        from .calculus import extrapolate
+
+        return extrapolate(self, A, A1, n_steps, variation=variation, **options)
+
+    def log(self, A, B, n_steps, **options):
+        """The discrete logarithm ``K (z_1 - z_0)`` of the ``n_steps``-step geodesic from A to B (a ``(2E,)``
+        array; ``return_path=True`` adds the path): :func:`nric.calculus.log` on this space."""
+        from .calculus import log
+
+        return log(self, A, B, n_steps, **options)
+
     # ------------------------------------------------------------------ interpolation
     def interpolate(self, A, B, n_steps: int, *, method: str = "geodesic", solver: str = "kkt",
                     start="linear", bending_weight: float | None = None, mu: float | None = None,

@@ -1,0 +1,198 @@
+"""Extrapolation (the discrete exponential map) and the logarithm: nric.calculus, ShapeSpace.extrapolate / .log,
+``nric extrapolate`` and the differentiable nric.nn.extrapolate.
+
+The identities are checked on geodesics converged to the precision floor (``tol=1e-13``): the exponential map
+amplifies what the geodesic leaves, so a loosely converged geodesic would not be shot back. The bound is
+``1e-8 x`` the bounding-box diagonal (vertices after rigid alignment); measured: 5e-15 (plate, K = 4), 4e-15
+(closed bar, K = 3), 5e-14 (square4, K = 4).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import nric
+from nric import shapes
+from nric.calculus import ExtrapolationResult, StepSolver, extrapolate, log
+from nric.errors import ConvergenceWarning, NRICError
+from nric.io import load_meshes
+
+from conftest import REPO, SHARED_DATA, bbox_diagonal, rigid_align
+
+BOUND = 1e-8  # x bounding-box diagonal: the acceptance bound of issue 18
+BENDING = 1e-3
+
+
+def _case(a, b, K):
+    (A, B), F = load_meshes([a, b])
+    space = nric.ShapeSpace(F, bending_weight=BENDING)
+    v, path = space.log(A, B, K, return_path=True)
+    assert path.success, path.message
+    return {"A": A, "B": B, "F": F, "K": K, "space": space, "path": path, "v": v,
+            "diag": bbox_diagonal(A)}
+
+
+@pytest.fixture(scope="module")
+def plate():
+    return _case(REPO / "data/plate/plate_rolledA.ply", REPO / "data/plate/plate_rolledB.ply", 4)
+
+
+@pytest.fixture(scope="module")
+def bar():
+    """Closed: six redundant integrability conditions per shape."""
+    return _case(REPO / "data/bar/bar_straight.ply", REPO / "data/bar/bar_twisted.ply", 3)
+
+
+@pytest.fixture(scope="module")
+def square():
+    a, b = SHARED_DATA / "simple/square4.ply", SHARED_DATA / "simple/square4_bent.ply"
+    if not a.exists():
+        pytest.skip(f"shared data not available: {a}")
+    return _case(a, b, 4)
+
+
+def _vertex_error(V, W, diag):
+    return float(np.abs(rigid_align(V, W) - W).max()) / diag
+
+
+# ---------------------------------------------------------------------------------------------- identities
+@pytest.mark.parametrize("name", ["plate", "bar", "square"])
+def test_extrapolating_the_first_two_shapes_reproduces_the_geodesic(name, request):
+    c = request.getfixturevalue(name)
+    path = c["path"]
+    res = c["space"].extrapolate(c["A"], path.vertices[1], c["K"])
+    assert isinstance(res, ExtrapolationResult)
+    assert res.success, res.message
+    assert res.z.shape == path.z.shape and res.vertices.shape == path.vertices.shape
+    assert np.array_equal(res.vertices[0], c["A"]) and np.array_equal(res.vertices[1], path.vertices[1])
+    for k in range(2, c["K"] + 1):
+        assert _vertex_error(res.vertices[k], path.vertices[k], c["diag"]) <= BOUND, k
+    # the last shape is B itself, up to a rigid motion
+    assert _vertex_error(res.vertices[-1], c["B"], c["diag"]) <= BOUND
+    assert res.max_integrability_violation <= 1e-11
+    assert [s["step"] for s in res.steps] == list(range(2, c["K"] + 1))
+    assert all(s["converged"] and 1 <= s["iterations"] <= 8 for s in res.steps)
+
+
+@pytest.mark.parametrize("name", ["plate", "bar", "square"])
+def test_shooting_with_the_logarithm_returns_B(name, request):
+    c = request.getfixturevalue(name)
+    v, K = c["v"], c["K"]
+    assert v.shape == (2 * c["space"].topo.n_edges,)
+    # the convention: v = K (z_1 - z_0) of the geodesic
+    assert np.allclose(c["path"].z[0] + v / K, c["path"].z[1], rtol=0, atol=1e-14)
+    res = c["space"].extrapolate(c["A"], n_steps=K, variation=v)
+    assert res.success, res.message
+    assert res.settings["first_step"] == "variation"
+    assert _vertex_error(res.vertices[-1], c["B"], c["diag"]) <= BOUND
+    assert np.abs(res.z[-1] - c["path"].z[-1]).max() <= BOUND * c["diag"]
+    # frame 1 is placed against A: it lies where the geodesic's first inner shape would be, up to the placement
+    assert _vertex_error(res.vertices[1], c["path"].vertices[1], c["diag"]) <= BOUND
+
+
+def test_extrapolation_beyond_the_geodesic_continues_it_smoothly(plate):
+    """Past B the shapes go on with the same step energy to first order, and frames move continuously."""
+    path = plate["path"]
+    res = extrapolate(plate["space"], plate["A"], path.vertices[1], 2 * plate["K"])
+    assert res.success, res.message
+    w = res.step_energies
+    assert np.all(np.abs(w / w[0] - 1) < 0.05)  # a discrete geodesic: nearly constant speed
+    jumps = np.abs(np.diff(res.vertices, axis=0)).max(axis=(1, 2))
+    assert jumps.max() <= 1.5 * jumps.min()  # no frame jumps out of the sequence
+
+
+# ---------------------------------------------------------------------------------------------- step internals
+def test_redundant_conditions_are_six_per_closed_component_and_the_rest_independent():
+    V_oct, F_oct = shapes.octahedron()
+    V_ico, F_ico = shapes.icosphere(1)
+    V = np.concatenate([V_oct, V_ico * 0.7 + 3.0])
+    F = np.concatenate([F_oct, F_ico + len(V_oct)])
+    space = nric.ShapeSpace(F, bending_weight=BENDING)
+    stepper = StepSolver(space, space.energy(BENDING))
+    assert stepper.n_redundant == 12
+    _, J = stepper.constraint_jacobian(nric.to_nric(V, space.topo))
+    drop = stepper.redundant_rows(J)
+    assert len(drop) == 12
+    s_all = np.linalg.svd(J.toarray(), compute_uv=False)
+    keep = np.setdiff1d(np.arange(J.shape[0]), drop)
+    s_keep = np.linalg.svd(J[keep].toarray(), compute_uv=False)
+    assert s_all[-12] / s_all[0] < 1e-12  # the full Jacobian is rank deficient by 12 ...
+    assert s_keep[-1] / s_keep[0] > 1e-6  # ... the kept rows are independent
+    # a surface with boundary has none
+    Vg, Fg = shapes.grid(4, 4)
+    assert StepSolver(nric.ShapeSpace(Fg), space.energy(BENDING)).n_redundant == 0
+
+
+def test_a_step_that_does_not_converge_stops_with_success_false_and_no_garbage(plate):
+    path = plate["path"]
+    with pytest.warns(ConvergenceWarning, match="step 2"):
+        res = extrapolate(plate["space"], plate["A"], path.vertices[1], 4, max_iter=1)
+    assert not res.success and "step 2" in res.message and "did not converge" in res.message
+    assert len(res.z) == 2 and len(res.vertices) == 2  # only the shapes before the failed step
+    assert len(res.steps) == 1 and not res.steps[0]["converged"]
+    assert np.all(np.isfinite(res.vertices))
+    json.dumps(res.report(), allow_nan=False)
+
+
+def test_a_variation_off_the_constraints_is_projected_first(plate):
+    rng = np.random.default_rng(3)
+    topo = plate["space"].topo
+    v = plate["v"].copy()
+    v[: topo.n_edges] += 1e-3 * rng.standard_normal(topo.n_edges) * v[: topo.n_edges].std()
+    res = extrapolate(plate["space"], plate["A"], n_steps=2, variation=v)
+    assert res.success, res.message
+    proj = res.settings["first_step_projection"]
+    assert proj["violation_before"] > 1e-9 and proj["violation_after"] <= 1e-11
+    assert res.max_integrability_violation <= 1e-11
+
+
+def test_float32_positions_are_accepted(square):
+    A32 = square["A"].astype(np.float32)
+    A1 = square["path"].vertices[1].astype(np.float32)
+    res = square["space"].extrapolate(A32, A1, 2)
+    assert res.success and res.vertices.dtype == np.float64 and res.z.dtype == np.float64
+
+
+def test_report_is_plain_json(plate):
+    res = plate["space"].extrapolate(plate["A"], plate["path"].vertices[1], 2)
+    rep = json.loads(json.dumps(res.report(), allow_nan=False))
+    assert rep["method"] == "extrapolate" and rep["n_steps"] == 2 and rep["n_steps_taken"] == 2
+    assert rep["success"] is True and rep["settings"]["bending_weight"] == BENDING
+    assert set(rep["steps"][0]) == {"step", "iterations", "optimality", "violation", "energy", "converged", "time"}
+
+
+# ---------------------------------------------------------------------------------------------- errors
+def test_errors_name_the_argument(plate):
+    space, A, A1 = plate["space"], plate["A"], plate["path"].vertices[1]
+    with pytest.raises(NRICError, match="A1, variation"):
+        space.extrapolate(A, n_steps=2)
+    with pytest.raises(NRICError, match="A1, variation"):
+        space.extrapolate(A, A1, 2, variation=plate["v"])
+    with pytest.raises(NRICError, match="^n_steps"):
+        space.extrapolate(A, A1, 0)
+    with pytest.raises(NRICError, match="^n_steps"):
+        space.extrapolate(A, A1)
+    with pytest.raises(NRICError, match="^tol must"):
+        space.extrapolate(A, A1, 2, tol=-1.0)
+    with pytest.raises(NRICError, match="^max_iter"):
+        space.extrapolate(A, A1, 2, max_iter=0)
+    with pytest.raises(NRICError, match="^variation: expected"):
+        space.extrapolate(A, n_steps=2, variation=plate["v"][:-1])
+    with pytest.raises(NRICError, match="^variation: the first step"):
+        space.extrapolate(A, n_steps=1, variation=-10 * np.abs(plate["v"]) - 1.0)
+    with pytest.raises(nric.MeshValidationError, match="A1 has 120"):
+        space.extrapolate(A, A1[:-1], 2)
+    with pytest.raises(nric.MeshValidationError, match="^A1: coordinates must be finite"):
+        space.extrapolate(A, np.where(np.arange(len(A1))[:, None] == 3, np.nan, A1), 2)
+
+
+def test_not_simply_connected_meshes_are_refused():
+    V, F = shapes.cylinder(8, 3)
+    with pytest.raises(NRICError, match="simply connected"):
+        nric.ShapeSpace(F).extrapolate(V, V, 2)
