@@ -225,6 +225,32 @@ def _path_arrays(space, path, bending_weight=None, bending_ratio=None):
     return V, Z, settings
 
 
+def _positions(X, name, n_vertices):
+    """``X`` as float64 ``(n_vertices, 3)`` finite positions, else an error naming the argument."""
+    from .errors import MeshValidationError
+
+    try:
+        X = np.asarray(X, np.float64)
+    except (TypeError, ValueError):
+        raise MeshValidationError(f"{name}: expected vertex positions (n_vertices, 3), got {type(X).__name__}") from None
+    if X.shape != (n_vertices, 3):
+        raise MeshValidationError(f"{name}: expected vertex positions of shape ({n_vertices}, 3) (the space's "
+                                  f"vertices), got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        bad = int(np.flatnonzero(~np.isfinite(X).all(1))[0])
+        raise MeshValidationError(f"{name}: coordinates must be finite, vertex {bad} is {X[bad].tolist()}")
+    return X
+
+
+def _check_simply_connected(space, what):
+    topo = space.topo
+    if not topo.simply_connected:
+        # Vertex integrability makes NRIC a mesh's only there (the holonomy around a loop is free otherwise), so a
+        # reflected NRIC would not be a shape.
+        raise NRICError(f"{what} needs a simply connected mesh (discs and spheres); this one has genus {topo.genus} "
+                        f"and {topo.n_boundary_loops} boundary loops")
+
+
 def _same_shape(space, za, zb, Va, Vb) -> bool:
     """Equal NRIC to rounding (equal shapes, or a rigid motion apart), as the region of change counts them."""
     from .region import region_of_change
@@ -351,6 +377,7 @@ def transport(space, path, variation, *, eps=None, bending_weight=None, bending_
     TransportResult
     """
     t0 = time.perf_counter()
+    _check_simply_connected(space, "transport")
     V, Z, settings = _path_arrays(space, path, bending_weight, bending_ratio)
     tip, eps = _tip_of(space, Z[0], V[0], variation, eps)
     return _ladder(space, V, Z, settings, tip, eps, t0)
@@ -493,15 +520,13 @@ def transfer(space, A, B, C, n_steps: int, *, bending_weight=None, bending_ratio
     TransferResult
     """
     from .geodesic import _kabsch
-    from .space import check_interpolate_options, check_shapes
+    from .space import check_interpolate_options
 
     t0 = time.perf_counter()
     K = check_interpolate_options(n_steps, bending_weight=bending_weight, bending_ratio=bending_ratio, tol=tol,
                                   max_iter=max_iter)
-    A, B = check_shapes(A, B)
-    _, C = check_shapes(A, C) if C is not None else (None, None)
-    if len(A) != space.topo.n_vertices:
-        raise NRICError(f"A: expected {space.topo.n_vertices} vertices (the space's), got {len(A)}")
+    A, B, C = (_positions(X, name, space.topo.n_vertices) for name, X in (("A", A), ("B", B), ("C", C)))
+    _check_simply_connected(space, "transfer")
     s = space.resolve_weight(A, B, bending_weight, bending_ratio)
     w, mu, lam = s["bending_weight"], space.mu, space.lam
     energy = space.energy(w, mu, lam)
