@@ -34,6 +34,7 @@ _LAZY = {
     "interpolate": "geodesic", "InterpolationResult": "geodesic", "path_energy": "geodesic",
     "bending_ratio": "regime",
     "ShapeSpace": "space",
+    "elastic_mean": "mean", "MeanResult": "mean",
     "ExtrapolationResult": "calculus",
     "TransportResult": "transport", "TransferResult": "transport", "ResampleResult": "resample",
 }

@@ -49,6 +49,8 @@ __all__ = [
     "default_bending_weight",
     "bending_ratio",
     "resolve_bending_weight",
+    "resolve_shapes_bending_weight",
+    "shapes_bending_ratio",
 ]
 
 PAPER_BENDING_WEIGHT = 1e-3
@@ -106,6 +108,11 @@ def default_bending_weight(A, B=None):
     0-d tensor (inside the band the weight does not depend on the shapes).
     """
     diagonal = bounding_box_diagonal(A) if B is None else 0.5 * (bounding_box_diagonal(A) + bounding_box_diagonal(B))
+    return _weight_of_size(diagonal)
+
+
+def _weight_of_size(diagonal):
+    """The default weight of shapes whose (mean) bounding-box diagonal is ``diagonal`` (a float or 0-d tensor)."""
     lo, hi = UNIT_SIZE
     # The band is decided on the value (a host read for device tensors).
     size = float(diagonal.detach()) if hasattr(diagonal, "detach") else diagonal
@@ -178,3 +185,63 @@ def resolve_bending_weight(A, B, edges, bending_weight=None, bending_ratio_=None
         ratio = bending_ratio_.reshape(()) if _torch_of(bending_ratio_) else float(bending_ratio_)
         return ratio * mean_edge_length(A, edges) ** 2, "from bending_ratio"
     return default_bending_weight(A, B), "default"
+
+
+def _mean_of(values):
+    """The mean of floats or 0-d tensors, independent of their order to the last bit: floats by the correctly
+    rounded ``math.fsum`` (two of them: ``0.5 * (a + b)`` exactly), tensors summed in sorted order."""
+    torch = _torch_of(*values)
+    if torch is not None:
+        like = next(v for v in values if isinstance(v, torch.Tensor))
+        stacked = torch.stack([torch.as_tensor(v, dtype=like.dtype, device=like.device).reshape(()) for v in values])
+        return torch.sort(stacked).values.sum() / len(values)
+    return math.fsum(values) / len(values)
+
+
+def resolve_shapes_bending_weight(shapes, edges, bending_weight=None, bending_ratio_=None):
+    """``(bending_weight, how)`` of an operation on several shapes alike (a mean): :func:`resolve_bending_weight`
+    with every shape counted the same way, so the weight does not depend on their order.
+
+    The default is the band rule of :func:`default_bending_weight` applied to the mean of the shapes'
+    bounding-box diagonals, each taken on its own (moving one shape rigidly changes nothing); for two shapes it
+    is ``default_bending_weight(A, B)``. A bending ratio refers to the mean over the shapes of their mean edge
+    length (:func:`shapes_bending_ratio`). Torch shapes give differentiable 0-d tensors, as there.
+
+    Parameters
+    ----------
+    shapes : sequence of (n_vertices, 3) float arrays or tensors, or an (n_shapes, n_vertices, 3) array
+    edges : (n_edges, 2) int array
+    bending_weight, bending_ratio_ : float or one-element float tensor, optional
+        At most one of them.
+
+    Raises
+    ------
+    NRICError
+        No shapes, both given, or a negative or non-finite value.
+    """
+    shapes = list(shapes)
+    if not shapes:
+        raise NRICError("resolve_shapes_bending_weight: expected at least one shape, got none")
+    if bending_weight is not None and bending_ratio_ is not None:
+        raise NRICError("give bending_weight or bending_ratio, not both "
+                         f"(got bending_weight={bending_weight!r}, bending_ratio={bending_ratio_!r})")
+    for name, value in (("bending_weight", bending_weight), ("bending_ratio", bending_ratio_)):
+        if value is not None:
+            _check_number(name, value)
+    if bending_weight is not None:
+        return (bending_weight if _torch_of(bending_weight) else float(bending_weight)), "given"
+    if bending_ratio_ is not None:
+        ratio = bending_ratio_.reshape(()) if _torch_of(bending_ratio_) else float(bending_ratio_)
+        return ratio * _mean_of([mean_edge_length(S, edges) for S in shapes]) ** 2, "from bending_ratio"
+    return _weight_of_size(_mean_of([bounding_box_diagonal(S) for S in shapes])), "default"
+
+
+def shapes_bending_ratio(bending_weight, shapes, edges) -> float:
+    """``bending_weight / m^2`` with ``m`` the mean over ``shapes`` of their mean edge length, as a float."""
+    torch = _torch_of(bending_weight, *shapes)
+    if torch is not None:
+        with torch.no_grad():
+            weight = bending_weight.detach() if isinstance(bending_weight, torch.Tensor) else bending_weight
+            lengths = [mean_edge_length(S.detach() if isinstance(S, torch.Tensor) else S, edges) for S in shapes]
+            return float(weight / _mean_of(lengths) ** 2)
+    return float(bending_weight) / _mean_of([mean_edge_length(S, edges) for S in shapes]) ** 2

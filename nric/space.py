@@ -397,6 +397,15 @@ class ShapeSpace:
 
         return log(self, A, B, n_steps, **options)
 
+    def mean(self, shapes, weights=None, **options):
+        """The elastic mean ``argmin_z sum_i w_i W[z_i, z]`` s.t. ``G(z) = 0`` of ``shapes`` (each
+        ``(n_vertices, 3)``; weights as given, default ``1 / n``): :func:`nric.mean.space_mean` on this space
+        (options ``bending_weight``, ``bending_ratio``, ``mu``, ``lam``, ``start``, ``placement``, ``tol``,
+        ``max_iter``, ``max_time``, ``spd_backend``, ``progress``). Returns a :class:`nric.mean.MeanResult`."""
+        from .mean import space_mean
+
+        return space_mean(self, shapes, weights, **options)
+
     # ------------------------------------------------------------------ interpolation
     def interpolate(self, A, B, n_steps: int, *, method: str = "geodesic", solver: str = "kkt",
                     start="linear", bending_weight: float | None = None, mu: float | None = None,
