@@ -196,3 +196,66 @@ def test_not_simply_connected_meshes_are_refused():
     V, F = shapes.cylinder(8, 3)
     with pytest.raises(NRICError, match="simply connected"):
         nric.ShapeSpace(F).extrapolate(V, V, 2)
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def test_cli_writes_frames_and_report(plate, tmp_path, capsys):
+    from test_cli import assert_one_line_error, run
+
+    from nric.io import load_mesh, save_mesh
+
+    a1 = tmp_path / "a1.ply"
+    save_mesh(a1, plate["path"].vertices[1], plate["F"])
+    a = REPO / "data/plate/plate_rolledA.ply"
+    out = tmp_path / "shot"
+    code, _, err = run(capsys, "extrapolate", a, a1, "--steps", plate["K"], "--out", out,
+                       "--bending-weight", BENDING)
+    assert code == 0, err
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [f"frame_{k:03d}.ply" for k in range(plate["K"] + 1)] + ["report.json"]
+    report = json.loads((out / "report.json").read_text())
+    assert report["success"] and report["method"] == "extrapolate" and len(report["steps"]) == plate["K"] - 1
+    assert report["frames"] == names[:-1] and report["inputs"] == [str(a), str(a1)]
+    assert np.array_equal(load_mesh(out / "frame_000.ply")[0], plate["A"])
+    assert np.array_equal(load_mesh(out / "frame_001.ply")[0], plate["path"].vertices[1])
+    last, _ = load_mesh(out / f"frame_{plate['K']:03d}.ply")
+    assert _vertex_error(last, plate["B"], plate["diag"]) <= BOUND  # the geodesic's end, through the files
+    assert "shape   2 of 4" in err  # progress on stderr
+
+    # an existing folder needs --force
+    code, _, err = run(capsys, "extrapolate", a, a1, "--steps", 2, "--out", out)
+    assert_one_line_error(code, err, "not empty", "--force")
+    # a step that does not converge: exit 1, the frames before it written
+    code, _, err = run(capsys, "extrapolate", a, a1, "--steps", 3, "--out", out, "--force", "--max-iter", 1,
+                       "--no-progress")
+    assert code == 1, err
+    assert sorted(p.name for p in out.iterdir()) == ["frame_000.ply", "frame_001.ply", "report.json"]
+    assert json.loads((out / "report.json").read_text())["success"] is False
+
+
+@pytest.mark.parametrize("argv, fragments", [
+    (["--steps", "0"], ["--steps must be between 1 and 10000"]),
+    (["--steps", "2", "--tol", "-1"], ["--tol must be a positive number"]),
+    (["--steps", "2", "--max-iter", "0"], ["--max-iter must be an integer >= 1"]),
+    (["--steps", "2", "--mu", "0"], ["--mu must be a finite number > 0"]),
+    (["--steps", "2", "--bending-weight", "1", "--bending-ratio", "1"], ["not allowed with argument"]),
+])
+def test_cli_user_errors_are_one_line(argv, fragments, tmp_path, capsys):
+    from test_cli import assert_one_line_error, run
+
+    a = REPO / "data/plate/plate_rolledA.ply"
+    code, _, err = run(capsys, "extrapolate", a, a, "--out", tmp_path / "x", *argv)
+    assert_one_line_error(code, err, *fragments)
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_refuses_meshes_of_other_connectivity_and_annuli(tmp_path, capsys):
+    from test_cli import assert_one_line_error, run
+
+    code, _, err = run(capsys, "extrapolate", REPO / "data/plate/plate_rolledA.ply", REPO / "data/bar/bar_straight.ply",
+                       "--steps", 2, "--out", tmp_path / "x")
+    assert_one_line_error(code, err, "share connectivity")
+    cyl = REPO / "data/cylinder/cylinder_straight.ply"
+    code, _, err = run(capsys, "extrapolate", cyl, REPO / "data/cylinder/cylinder_bent.ply", "--steps", 2,
+                       "--out", tmp_path / "y")
+    assert_one_line_error(code, err, "simply connected")
