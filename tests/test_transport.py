@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from test_cli import assert_one_line_error, run
 
 from nric import shapes
@@ -100,7 +101,7 @@ def test_transport_is_linear_to_order_eps(sheet, path_ac):
     assert np.abs(two.variation - 2 * one.variation).max() < 1e-6 * scale
     assert np.abs(small.variation - one.variation).max() < 1e-3 * scale
     # The carried variation is tangent at the last shape: its tip is integrable.
-    G = space.constraints().values(__import__("torch").from_numpy(one.z)).numpy()
+    G = space.constraints().values(torch.from_numpy(one.z)).numpy()
     assert np.abs(G).max() < 1e-11
     report = one.report()
     json.dumps(report, allow_nan=False)
