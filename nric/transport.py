@@ -9,9 +9,9 @@ the Euler-Lagrange equations of the 2-step path ``p, m, q`` at its middle shape,
     d/dm (W[p, m] + W[m, q]) + J(m)^T lam = 0        (every free entry of m: lengths, interior dihedrals)
     G(q) = 0
 
-unknowns ``q`` (free entries) and ``lam`` (one multiplier per integrability condition of ``m``), solved by
-Newton's method with a sparse LU of ``[[D_1 D_2 W[m, q], J(m)^T], [J(q), 0]]`` (Rumpf and Wirth's discrete
-exponential map; Heeren et al. 2014, Sec. 4).
+unknowns ``q`` (free entries) and ``lam`` (one multiplier per integrability condition of ``m``): one step of
+the discrete exponential map (Rumpf and Wirth 2015), solved by :class:`nric.calculus.StepSolver` (Newton with a
+sparse LU of ``[[D_1 D_2 W[m, q], -J(m)^T], [J(q), 0]]``; closed surfaces handled there).
 
 **Pole ladder** (Lorenzi and Pennec 2013): to carry the tip ``p_k`` at ``z_k`` to ``z_{k+1}``, reflect it through
 the midpoint ``m_k`` of the segment ``z_k .. z_{k+1}`` (a 2-step geodesic, :meth:`ShapeSpace.interpolate` with
@@ -41,7 +41,7 @@ Lorenzi, Pennec. Efficient parallel transport of deformations in time series of 
 ladder. J Math Imaging Vis 50 (2014) 5-17.
 Pennec. Parallel transport with pole ladder: a third order scheme in affine connection spaces which is exact in
 affine symmetric spaces. arXiv:1805.11436 (2018).
-Heeren, Rumpf, Schröder, Wardetzky, Wirth. Exploring the geometry of the space of shells. CGF 33(5) (2014).
+Rumpf, Wirth. Variational time discretization of geodesic calculus. IMA J. Numer. Anal. 35(3) (2015).
 """
 
 from __future__ import annotations
@@ -50,20 +50,12 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 import torch
 
 from .errors import NRICError
 
 __all__ = ["TransferResult", "TransportResult", "reflect", "shoot", "transfer", "transport"]
 
-# Newton of one reflection: stop once max |G(q)| is at the geodesic solver's constraint tolerance and the last
-# step moved no length by more than this fraction of the mean edge length and no angle by more than this many
-# radians (the convergence is quadratic: the error after such a step is at rounding).
-_TOL_CONSTRAINT = 1e-11
-_TOL_STEP = 1e-10
-_MAX_ITER = 30
 # Default size of a variation's tip: its largest change of a length (relative to the mean edge length) or of an
 # angle (radians). The transported difference is linear in v to O(eps); the Newton error enters as 1e-14 / eps.
 DEFAULT_EPS = 1e-4
@@ -78,8 +70,12 @@ class _Step:
 
 
 # ---------------------------------------------------------------------------------------------- the primitive
-def reflect(space, p, m, *, energy, q0=None, max_iter: int = _MAX_ITER) -> _Step:
+def reflect(space, p, m, *, energy=None, stepper=None) -> _Step:
     """The shape ``q`` such that ``m`` is the discrete geodesic midpoint of ``p .. q`` (see the module docstring).
+
+    One step of the discrete exponential map, :meth:`nric.calculus.StepSolver.step` (Newton with a sparse LU,
+    started from the flat reflection ``2 m - p``, iterated to the precision floor; on closed surfaces the six
+    redundant integrability conditions per component are dropped there).
 
     Parameters
     ----------
@@ -89,95 +85,43 @@ def reflect(space, p, m, *, energy, q0=None, max_iter: int = _MAX_ITER) -> _Step
     m : (2 * n_edges,) float64 array
         The midpoint (integrable).
     energy : ShellEnergy
-        The energy of the paths (:meth:`ShapeSpace.energy`).
-    q0 : (2 * n_edges,) float64 array, optional
-        Newton's start; default ``2 m - p`` (the flat reflection).
+        The energy of the paths (:meth:`ShapeSpace.energy`); or give ``stepper``.
+    stepper : nric.calculus.StepSolver, optional
+        A step solver of this space and energy, reused across reflections.
 
     Returns
     -------
     _Step
-        ``q`` (boundary-edge dihedrals 0), ``success``, ``message``, ``iterations``.
+        ``q``, ``success``, ``message``, ``iterations``.
     """
-    from .path import free_indices
-
-    topo = space.topo
-    E = topo.n_edges
     p = np.asarray(p, np.float64)
     m = np.asarray(m, np.float64)
     if np.array_equal(p, m):  # W[m, m] has zero gradients: q = m with lam = 0 solves the equations exactly
         return _Step(m.copy(), True, "the shape is the midpoint: its reflection is itself", 0)
-    free = free_indices(topo)
-    op = space.constraints()
-    scale = np.ones(2 * E)
-    scale[:E] = float(np.mean(m[:E]))  # lengths measured relative to the mean edge length, angles in radians
-    q = (2.0 * m - p) if q0 is None else np.array(q0, np.float64)
-    held = np.setdiff1d(np.arange(2 * E), free)
-    q[held] = m[held]  # boundary-edge dihedrals: 0 in every shape
-    pt, mt = torch.from_numpy(p), torch.from_numpy(m)
-    with torch.no_grad():
-        grad_pm = energy.derivatives(pt, mt, order=1, check=False).grad_def.numpy()  # d/dm W[p, m]
-        Jm = op.jacobian(mt, check=False)[:, free].tocsc()
-    n_free, n_c = len(free), Jm.shape[0]
+    if stepper is None:
+        from .calculus import StepSolver
 
-    def residual(q):
-        qt = torch.from_numpy(q)
-        with torch.no_grad():
-            d = energy.derivatives(mt, qt, order=1, check=False)
-            Gq = op.values(qt).numpy() if n_c else np.zeros(0)
-        return (grad_pm + d.grad_ref.numpy())[free], Gq, bool(torch.isfinite(d.value))
-
-    g, Gq, finite = residual(q)
-    if not finite:
-        return _Step(q, False, "reflect: the start is not an admissible shape (a triangle inequality fails)", 0)
-    # The equations are linear in lam with a constant coefficient J(m)^T, so after the first Newton step lam is
-    # the same whatever its start: zero.
-    lam = np.zeros(n_c)
-    last_step = np.inf
-    for it in range(max_iter + 1):  # loop over Newton iterations
-        viol = float(np.abs(Gq).max(initial=0.0))
-        if viol <= _TOL_CONSTRAINT and last_step <= _TOL_STEP:
-            return _Step(q, True, f"converged in {it} Newton iterations (max |G| {viol:.1e})", it)
-        if it == max_iter:
-            break
-        with torch.no_grad():
-            H = energy.hessian(mt, torch.from_numpy(q), "ref_def", check=False)[free][:, free]
-            Jq = op.jacobian(torch.from_numpy(q), check=False)[:, free] if n_c else None
-        r = np.concatenate([g + Jm.T @ lam, Gq])
-        K = sp.bmat([[H, Jm.T], [Jq, None]], format="csc") if n_c else H.tocsc()
-        try:
-            step = spla.splu(K).solve(-r)
-        except RuntimeError as exc:  # a singular matrix: the reflection is not locally unique here
-            return _Step(q, False, f"reflect: the Newton matrix is singular at iteration {it} ({exc})", it)
-        dq, dlam = step[:n_free], step[n_free:]
-        # Backtrack only to stay admissible (an overshoot that breaks a triangle); Newton steps are full
-        # otherwise, which is what makes the convergence quadratic.
-        t = 1.0
-        for _ in range(30):  # loop over step halvings
-            q_try = q.copy()
-            q_try[free] += t * dq
-            g_try, G_try, finite = residual(q_try)
-            if finite:
-                break
-            t *= 0.5
-        else:
-            return _Step(q, False, f"reflect: no admissible Newton step at iteration {it}", it)
-        q, g, Gq, lam = q_try, g_try, G_try, lam + t * dlam
-        last_step = float(np.abs(t * dq / scale[free]).max(initial=0.0))
-    return _Step(q, False, f"reflect: no convergence in {max_iter} Newton iterations (max |G| {viol:.1e}, "
-                 f"last step {last_step:.1e})", max_iter)
+        stepper = StepSolver(space, energy)
+    q, _, info = stepper.step(p, m)
+    return _Step(q, bool(info["converged"]), info["message"], int(info["iterations"]))
 
 
-def shoot(space, z0, z1, n_steps: int, *, energy):
+def shoot(space, z0, z1, n_steps: int, *, energy=None, stepper=None):
     """The discrete exponential map: ``z_0 .. z_K`` with ``z_{k+1}`` the reflection of ``z_{k-1}`` through ``z_k``.
 
-    Returns ``(Z, success, message, iterations)``, ``Z`` of shape ``(n_steps + 1, 2 * n_edges)``.
+    Returns ``(Z, success, message, iterations)``, ``Z`` of shape ``(n_steps + 1, 2 * n_edges)`` (after a step
+    that did not converge, its best iterate repeated).
     """
+    if stepper is None:
+        from .calculus import StepSolver
+
+        stepper = StepSolver(space, energy)
     K = int(n_steps)
     Z = np.empty((K + 1, len(z0)))
     Z[0], Z[1] = z0, z1
     iterations = 0
     for k in range(1, K):  # loop over steps
-        step = reflect(space, Z[k - 1], Z[k], energy=energy)
+        step = reflect(space, Z[k - 1], Z[k], stepper=stepper)
         Z[k + 1] = step.q
         iterations += step.iterations
         if not step.success:
@@ -385,11 +329,15 @@ def transport(space, path, variation, *, eps=None, bending_weight=None, bending_
 
 def _ladder(space, V, Z, settings, tip, eps, t0):
     """The pole ladder of tip ``tip`` (NRIC) along the path ``V``, ``Z`` (see :func:`transport`)."""
-    energy = space.energy(settings["bending_weight"], settings["mu"], settings["lambda"])
+    from .calculus import StepSolver
+
+    stepper = StepSolver(space, space.energy(settings["bending_weight"], settings["mu"], settings["lambda"]))
     K = len(Z) - 1
     tips = np.empty_like(Z)
     signs = np.ones(K + 1, np.int64)
-    tips[0] = tip
+    # A tip equal to the first shape to rounding is no variation: the shape itself (its steps would be below the
+    # precision the reflections can resolve).
+    tips[0] = Z[0] if _same_shape(space, tip, Z[0], V[0], V[0]) else tip
     sign, n_rungs, n_refl, iters = 1, 0, 0, 0
     success, message = True, ""
     t_mid = 0.0
@@ -412,7 +360,7 @@ def _ladder(space, V, Z, settings, tip, eps, t0):
             success, message = False, f"segment {k}: the midpoint did not converge: {mid.message}"
             tips[k + 1:] = tips[k]
             break
-        step = reflect(space, tips[k], mid.z[1], energy=energy, q0=Z[k + 1] - (tips[k] - Z[k]))
+        step = reflect(space, tips[k], mid.z[1], stepper=stepper)
         n_refl += 1
         iters += step.iterations
         tips[k + 1], sign = step.q, -sign
@@ -427,7 +375,7 @@ def _ladder(space, V, Z, settings, tip, eps, t0):
         if np.array_equal(end, Z[-1]):
             end = Z[-1].copy()
         else:
-            step = reflect(space, end, Z[-1], energy=energy, q0=2.0 * Z[-1] - end)
+            step = reflect(space, end, Z[-1], stepper=stepper)
             n_refl += 1
             iters += step.iterations
             end = step.q
@@ -542,7 +490,10 @@ def transfer(space, A, B, C, n_steps: int, *, bending_weight=None, bending_ratio
     if success:
         # The tip is A -> B's first shape as solved (its NRIC, unwrapped as the solver left it), eps = 1.
         V_ac, Z_ac, s_ac = _path_arrays(space, ac, w)
-        tr = _ladder(space, V_ac, Z_ac, s_ac, ab.z[1].copy(), 1.0, time.perf_counter())
+        tip = ab.z[1].copy()
+        if _same_shape(space, tip, ab.z[0], A, B):  # B is A moved rigidly: no deformation to carry
+            tip = Z_ac[0].copy()
+        tr = _ladder(space, V_ac, Z_ac, s_ac, tip, 1.0, time.perf_counter())
     t_tr = time.perf_counter()
     zC = space.nric(C)
     if tr is not None and not tr.success:

@@ -199,3 +199,17 @@ def test_cli_transfer(tmp_path, capsys, sheet):
     code, _, err = run(capsys, "transfer", paths["A"], paths["B"], paths["C"], "--steps", 2, "--out",
                        tmp_path / "D.stl", "--force")
     assert_one_line_error(code, err, "--out", ".ply")
+
+
+def test_closed_surface(sheet):
+    # On a sphere six integrability conditions are redundant (the step solver drops them): the ladder and the
+    # shooting still converge, and transfer(A, B, A) is B.
+    V, F = shapes.icosphere(1)
+    space = ShapeSpace(F)
+    B, C = V * [1.2, 1.0, 0.9], V * [1.0, 1.1, 1.0]
+    result = space.transfer(V, B, V, 2)
+    assert result.success, result.message
+    assert np.abs(result.vertices - B).max() < 1e-9 * _diag(B)
+    result = space.transfer(V, B, C, 2)
+    assert result.success, result.message
+    assert result.transport.n_reflections == 2 and result.max_integrability_violation < 1e-11
