@@ -234,7 +234,8 @@ class StepSolver:
         scale = max(float(np.abs(g_prev).max(initial=0.0)), float(abs(d_prev.value)), 1e-300)
         if not np.all(np.isfinite(g_prev)):
             return z_cur, None, {"iterations": 0, "optimality": np.inf, "violation": np.inf, "converged": False,
-                                 "message": "the two given shapes have no finite energy (a triangle collapsed)"}
+                                 "message": "the two given shapes have no finite energy (a triangle collapsed)",
+                                 "keep": None}
         _, A = self.constraint_jacobian(z_cur)
         drop = self.redundant_rows(A)
         keep = np.setdiff1d(np.arange(self.m), drop)
@@ -275,11 +276,7 @@ class StepSolver:
             if iterations >= self.max_iter:
                 message = f"no convergence in {self.max_iter} Newton iterations"
                 break
-            with torch.no_grad():
-                d = energy.derivatives(zc, torch.from_numpy(z), order=2, check=False, blocks=("ref_def",))
-            H = energy.assemble_hessian("ref_def", d.hessian["ref_def"][2]).tocsr()[free][:, free]
-            _, B = self.constraint_jacobian(z)
-            M = sp.bmat([[H, -A_keep_t], [B[keep], None]], format="csc")
+            M = self.newton_matrix(zc, z, A_keep_t, keep)
             rhs = -np.concatenate([F1, G[keep]])
             try:
                 delta = splu(M).solve(rhs)
@@ -316,7 +313,19 @@ class StepSolver:
             message = (f"{message}: max |EL residual| {o:.2e} (relative, tol {self.tol:g}), max |G| {v:.2e} "
                        f"(tol {self.tol_constraint:g})")
         return z, lam, {"iterations": iterations, "optimality": o, "violation": v, "converged": bool(converged),
-                        "message": message}
+                        "message": message, "keep": keep}
+
+    def newton_matrix(self, z_cur, z_next, A_keep_t, keep) -> sp.csc_matrix:
+        """The step's Newton matrix at ``z_next``: ``[[d2W[z_cur, z_next] / dz_cur dz_next, -J(z_cur)[keep]^T],
+        [J(z_next)[keep], 0]]`` over the free entries and the kept conditions (``A_keep_t = J(z_cur)[keep]^T``)."""
+        zc = z_cur if isinstance(z_cur, torch.Tensor) else torch.from_numpy(np.asarray(z_cur, np.float64))
+        with torch.no_grad():
+            d = self.energy.derivatives(zc, torch.from_numpy(z_next), order=2, check=False, blocks=("ref_def",))
+        # Entry (r, c) of ref_def is d2W / dz_cur[r] dz_next[c]: the derivative of the Euler-Lagrange row r
+        # (a gradient in z_cur) with respect to the unknown z_next[c].
+        H = self.energy.assemble_hessian("ref_def", d.hessian["ref_def"][2]).tocsr()[self.free][:, self.free]
+        _, B = self.constraint_jacobian(z_next)
+        return sp.bmat([[H, -A_keep_t], [B[keep], None]], format="csc")
 
     def project(self, z, max_iter=20):
         """The integrable NRIC nearest to ``z`` in the free entries, to first order per iteration

@@ -259,3 +259,91 @@ def test_cli_refuses_meshes_of_other_connectivity_and_annuli(tmp_path, capsys):
     code, _, err = run(capsys, "extrapolate", cyl, REPO / "data/cylinder/cylinder_bent.ply", "--steps", 2,
                        "--out", tmp_path / "y")
     assert_one_line_error(code, err, "simply connected")
+
+
+# ---------------------------------------------------------------------------------------------- torch
+def _tiny_disc():
+    V, F = shapes.grid(2, 2)  # 9 vertices, one interior
+    rng = np.random.default_rng(0)
+    V = np.asarray(V, float) + 0.02 * rng.standard_normal(V.shape)
+    return V, shapes.roll(V, 0.1) + 0.005 * rng.standard_normal(V.shape), F
+
+
+def _tiny_closed():
+    V, F = shapes.octahedron()
+    rng = np.random.default_rng(1)
+    V = np.asarray(V, float) + 0.05 * rng.standard_normal((6, 3))
+    return V, V * np.array([1.05, 1.0, 0.97]) + 0.01 * rng.standard_normal((6, 3)), F
+
+
+def _directional_check(f, inputs, n_directions=2, h=1e-6, seed=0):
+    """Central differences of the scalar ``f`` along random directions against its autograd gradient."""
+    inputs = [x.detach().clone().requires_grad_(True) for x in inputs]
+    grads = torch.autograd.grad(f(*inputs), inputs)
+    rng = np.random.default_rng(seed)
+    for _ in range(n_directions):
+        d = [torch.from_numpy(rng.standard_normal(tuple(x.shape))) for x in inputs]
+        with torch.no_grad():
+            plus = f(*[x + h * dx for x, dx in zip(inputs, d)])
+            minus = f(*[x - h * dx for x, dx in zip(inputs, d)])
+        fd = float((plus - minus) / (2 * h))
+        ad = float(sum((g * dx).sum() for g, dx in zip(grads, d)))
+        assert abs(fd - ad) <= 1e-6 * max(1.0, abs(ad)), (fd, ad)
+
+
+@pytest.mark.parametrize("mesh", [_tiny_disc, _tiny_closed])
+def test_nn_extrapolate_is_the_library_and_its_gradient_matches_finite_differences(mesh):
+    from nric.nn import extrapolate as nn_extrapolate
+
+    V, V1, F = mesh()
+    space = nric.ShapeSpace(F, bending_weight=BENDING)
+    A, A1 = torch.tensor(V), torch.tensor(V1)
+    Z = nn_extrapolate(A, A1, space, 3)
+    assert Z.shape == (4, 2 * space.topo.n_edges) and Z.dtype == torch.float64
+    assert np.array_equal(Z.numpy(), space.extrapolate(V, V1, 3).z)  # the library's shapes, bit for bit
+    weights = torch.from_numpy(np.random.default_rng(5).standard_normal(Z.shape[-1]))
+    _directional_check(lambda a, a1: (nn_extrapolate(a, a1, space, 3)[-1] * weights).sum(), [A, A1])
+
+
+def test_nn_extrapolate_in_nric_and_float32():
+    from nric.nn import extrapolate as nn_extrapolate
+
+    V, V1, F = _tiny_disc()
+    space = nric.ShapeSpace(F, bending_weight=BENDING)
+    z0, z1 = (torch.from_numpy(nric.to_nric(X, space.topo)) for X in (V, V1))
+    weights = torch.from_numpy(np.random.default_rng(6).standard_normal(z0.shape[-1]))
+    _directional_check(lambda a, b: (nn_extrapolate(a, b, space, 2, bending_weight=BENDING)[-1] * weights).sum(),
+                       [z0, z1])
+    with pytest.raises(ValueError, match="^bending_weight"):
+        nn_extrapolate(z0, z1, space, 2)
+    A32 = torch.tensor(V, dtype=torch.float32, requires_grad=True)
+    Z32 = nn_extrapolate(A32, torch.tensor(V1, dtype=torch.float32), space, 2)
+    assert Z32.dtype == torch.float32
+    Z32[-1].sum().backward()
+    assert A32.grad is not None and A32.grad.dtype == torch.float32 and torch.isfinite(A32.grad).all()
+    # batches: one shot per item
+    Zb = nn_extrapolate(torch.tensor(np.stack([V, V1])), torch.tensor(np.stack([V1, V])), space, 2)
+    assert Zb.shape == (2, 3, 2 * space.topo.n_edges)
+    assert torch.equal(Zb[0], nn_extrapolate(torch.tensor(V), torch.tensor(V1), space, 2))
+
+
+def test_nn_extrapolate_raises_where_a_step_does_not_converge():
+    from nric.nn import extrapolate as nn_extrapolate
+
+    V, V1, F = _tiny_disc()
+    with pytest.raises(RuntimeError, match="step 2"):
+        nn_extrapolate(torch.tensor(V), torch.tensor(V1), F, 3, bending_weight=BENDING, max_iter=1)
+    with pytest.raises(TypeError, match="^A1"):
+        nn_extrapolate(torch.tensor(V), V1, F, 3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mesh", [_tiny_disc, _tiny_closed])
+def test_nn_extrapolate_gradcheck(mesh):
+    from nric.nn import extrapolate as nn_extrapolate
+
+    V, V1, F = mesh()
+    space = nric.ShapeSpace(F, bending_weight=BENDING)
+    inputs = (torch.tensor(V, requires_grad=True), torch.tensor(V1, requires_grad=True))
+    assert torch.autograd.gradcheck(lambda a, a1: nn_extrapolate(a, a1, space, 3)[-1], inputs, eps=1e-6,
+                                    atol=1e-6, rtol=1e-4)

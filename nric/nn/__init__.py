@@ -39,6 +39,7 @@ from .admissible import admissible_lengths, length_box, length_parameters
 from .decoder import NRICDecoder
 from .geodesic import GeodesicPath, geodesic_path
 from .modules import DiscreteGeodesic, IntegrabilityModule, NRICMap, NRICShape, ShellEnergyModule
+from .calculus import extrapolate  # the discrete exponential map, differentiable in its two shapes
 
 __all__ = [
     "NRICMap",
@@ -49,6 +50,7 @@ __all__ = [
     "DiscreteGeodesic",
     "GeodesicPath",
     "geodesic_path",
+    "extrapolate",
     "admissible_lengths",
     "length_box",
     "length_parameters",
