@@ -403,7 +403,7 @@ def test_placement_reaches_a_rigidly_moved_target():
 def test_placement_gradcheck_and_batches():
     A, B, F = _small_pair()
     shape = NRICShape(A, F)
-    names = ("rotation_params", "translation_params", "dihedrals")
+    names = ("rotation_params", "translation_params", "dihedral_params")
 
     def forward(*values):
         return functional_call(shape, dict(zip(names, values)), ())
@@ -424,3 +424,21 @@ def test_placement_gradcheck_and_batches():
             single.rotation_params.copy_(batch.rotation_params[k])
             single.translation_params.copy_(batch.translation_params[k])
         assert (batch()[k] - single()).abs().max() <= 1e-12
+
+
+def test_placement_integrates_from_the_dual_centre_with_scaled_dihedral_parameters():
+    A, _, F = _small_pair()
+    V, G = shapes.grid(10, 10)
+    shape, fixed = NRICShape(V, G), NRICShape(V, G, placement=False)
+    assert fixed.seed_faces is None
+    seed = int(shape.seed_faces[0])
+    # The seed lies in the middle of the 10 x 10 sheet (a corner face is face 0).
+    centre = V[G[seed]].mean(0)
+    assert np.abs(centre[:2] - 0.5).max() <= 0.15
+    # Dihedrals are dihedral_scale * dihedral_params, the scale diag / mean edge length; values unchanged at init.
+    small = NRICShape(A, F)
+    E = small.topo.n_edges
+    lengths = small.reference_lengths
+    assert torch.allclose(small.dihedral_scale, torch.tensor([bbox_diagonal(A)], dtype=torch.float64) / lengths.mean())
+    assert (small.z[E:] - fixed.__class__(A, F, placement=False).z[E:]).abs().max() <= 1e-15
+    assert (small() - torch.from_numpy(A)).abs().max() <= 1e-14 * bbox_diagonal(A)

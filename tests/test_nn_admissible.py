@@ -124,11 +124,12 @@ def test_adam_fit_rolled_plate_runs_1000_steps_with_finite_gradients():
     shape, losses = _adam_fit(A, B, F)
     z = shape.z.detach()
     assert bool((triangle_inequality_margins(z, shape.topo) > 0).all())
-    # Integrated from A's seed face, B's NRIC give B turned by 176 degrees: the learnable placement turns it
-    # back. Without it (placement=False) the fit stalls at 22 % of the initial loss (19.5 -> 4.2); with it
-    # 1000 steps reach 7.4 % (1.8 % after 4000: the rest is the deformation itself, which is slow for Adam).
+    # B's NRIC integrated from A's seed face give B turned by 176 degrees: the learnable placement turns it
+    # back. Without it (placement=False) the fit stalls at 22 % of the initial loss (19.5 -> 4.2); a placement
+    # alone reaches 7.4 %; integrating from the dual graph's centre with dihedrals in units of diag / mean
+    # edge length reaches 5.9e-4 of it (measured).
     assert losses[0] == pytest.approx(19.503051132308, rel=1e-9)
-    assert losses[-1] <= 0.08 * losses[0]
+    assert losses[-1] <= 0.01 * losses[0]
     assert all(b <= a * (1 + 1e-3) for a, b in zip(losses[::50], losses[50::50]))  # decreasing, 50 steps apart
 
 
@@ -137,5 +138,5 @@ def test_readme_fit_reaches_one_percent_of_its_initial_loss():
     A, F = load_mesh(DATA / "plate" / "plate_rolledA.ply")
     B, _ = load_mesh(DATA / "plate" / "plate_rolledB.ply")
     shape, losses = _adam_fit(A, B, F)
-    assert losses[-1] <= 0.01 * losses[0]  # measured: 1.0e-4 of it (2.5e-4 with placement=False)
+    assert losses[-1] <= 0.01 * losses[0]  # measured: 1.2e-3 of it
     assert shape.rotation_params.abs().max() > 0  # the placement took part

@@ -192,6 +192,44 @@ class IntegrabilityModule(nn.Module):
         return f"n_edges={self.topo.n_edges}, n_constraints={self.op.n_constraints}"
 
 
+def _central_faces(topo) -> np.ndarray:
+    """One face per connected component near the centre of the dual graph (the face adjacency graph): up to six
+    far-apart faces are found by breadth-first sweeps; the face with the smallest largest depth from them."""
+    nbr = np.asarray(topo.face_neighbors)
+    comp = np.asarray(topo.face_components)
+
+    def depths(start):
+        d = np.full(topo.n_faces, -1, np.int64)
+        d[start] = 0
+        frontier, level = np.asarray([start]), 0
+        while len(frontier):
+            cand = nbr[frontier].ravel()
+            cand = np.unique(cand[cand >= 0])
+            cand = cand[d[cand] < 0]
+            level += 1
+            d[cand] = level
+            frontier = cand
+        return d
+
+    seeds = []
+    for c in range(int(comp.max()) + 1):
+        members = np.flatnonzero(comp == c)
+        # Farthest-point sampling of up to six extremal faces, then the face whose largest depth from them
+        # is smallest (ties: the smallest sum) approximates the centre in linear time.
+        dist = [depths(int(members[0]))]
+        sources = []
+        for _ in range(6):
+            far = int(members[np.argmax(np.min(dist[1:] if sources else dist, axis=0)[members])])
+            if far in sources:
+                break
+            sources.append(far)
+            dist.append(depths(far))
+        d = np.stack(dist[1:])[:, members]
+        key = d.max(0) * (d.shape[0] * topo.n_faces + 1) + d.sum(0)
+        seeds.append(int(members[np.argmin(key)]))
+    return np.asarray(seeds, np.int64)
+
+
 class NRICShape(nn.Module):
     """A mesh (or a batch of meshes of one connectivity) whose NRIC are learnable parameters.
 
@@ -219,7 +257,17 @@ class NRICShape(nn.Module):
     ----------
     length_params : (..., n_edges) nn.Parameter
         ``u`` (admissible parametrisation only).
-    dihedrals : (..., n_edges) nn.Parameter
+    dihedrals : (..., n_edges) tensor
+        A parameter (raw) or ``dihedral_scale * dihedral_params`` (admissible).
+    dihedral_params : (..., n_edges) nn.Parameter
+        Dihedrals in units of ``dihedral_scale`` = bounding-box diagonal / mean edge length of ``V`` (admissible
+        only): Adam moves every parameter by about its learning rate per step, and a bend of O(1) radians over
+        the mesh changes each dihedral by about its share of the edges across it, so in these units the
+        dihedrals travel their way in as many steps as the lengths cross their box.
+    seed_faces : (n_components,) int array or None
+        With ``placement=True``, the integration starts at the face nearest the centre of the dual graph in every
+        component (the shortest lever arms from the seed); ``None`` (``placement=False``): the lowest-index
+        face, as before.
     rotation_params : (..., 3) nn.Parameter
         Axis-angle vector (radians) of the placement's rotation about ``placement_center``; zero at init
         (``placement=True`` only).
@@ -260,9 +308,22 @@ class NRICShape(nn.Module):
             self.register_buffer("length_box", length_box(self.reference_lengths, self.topo, self.fraction))
             self.register_buffer("_interior_mask", interior)
             self.length_params = nn.Parameter(torch.zeros_like(z[..., :E]))
-        self.dihedrals = nn.Parameter(z[..., E:].clone())
-        self._integrability = Integrability(self.topo)
         self.placement = bool(placement)
+        if parametrization == "raw":
+            self.dihedrals = nn.Parameter(z[..., E:].clone())
+        else:
+            # Dihedrals in units of diag / mean edge length (the number of edges across the mesh): Adam moves
+            # every parameter by about lr per step, and an O(1)-radian bend spread over the edges across the mesh
+            # needs each of them to travel as far as the lengths' whole box; in these units it does so in
+            # comparable steps (measured: plate121 A -> B 7.4 % -> 0.01 % of the initial loss in 1000 steps).
+            mean_length = z[..., :E].mean(-1, keepdim=True)
+            diag = torch.linalg.vector_norm(V.amax(-2) - V.amin(-2), dim=-1, keepdim=True)
+            self.register_buffer("dihedral_scale", diag / mean_length)
+            self.dihedral_params = nn.Parameter(z[..., E:] / self.dihedral_scale)
+        # With a placement, integrate from the centre of the dual graph (smallest breadth-first depth): the
+        # shortest lever arms from the seed face, so a dihedral near the seed does not swing the whole mesh.
+        self.seed_faces = _central_faces(self.topo) if self.placement else None
+        self._integrability = Integrability(self.topo)
         if self.placement:
             # Rotation about the centroid (not the origin): rotation and translation then act nearly
             # independently, which keeps the optimisation well conditioned wherever the mesh sits.
@@ -275,6 +336,8 @@ class NRICShape(nn.Module):
     def __getattr__(self, name):
         if name == "lengths" and self.__dict__.get("parametrization") == "admissible":
             return admissible_lengths(self.length_params, self.reference_lengths, self.length_box)
+        if name == "dihedrals" and self.__dict__.get("parametrization") == "admissible":
+            return self.dihedral_params * self.dihedral_scale.to(self.dihedral_params.dtype)
         return super().__getattr__(name)
 
     @property
@@ -314,7 +377,7 @@ class NRICShape(nn.Module):
         seed faces placed as in ``anchor``, then moved by the learnable rigid placement; differentiable, finite
         values and gradients for any parameters."""
         z = self.z
-        X = reconstruct_frames(z, self.topo, like=self.anchor.to(z.dtype))
+        X = reconstruct_frames(z, self.topo, like=self.anchor.to(z.dtype), seed_face=self.seed_faces)
         if not self.placement:
             return X
         c = self.placement_center.to(X.dtype)[..., None, :]
@@ -381,10 +444,15 @@ class DiscreteGeodesic(nn.Module):
         if A.shape != B.shape:
             raise ValueError(f"A, B: expected the same shape (..., n_vertices, 3), got {tuple(A.shape)} and "
                              f"{tuple(B.shape)}")
-        self.topo = _topology(F, A.shape[-2])
+        from ..space import ShapeSpace
+
+        # The space of the pairs' connectivity: their energies, constraints and the solver's set-up, reused
+        # by every solve() of every pair (one pattern: same n_steps, every entry free).
+        self.space = ShapeSpace(_topology(F, A.shape[-2]), mu=mu, lam=lam)
+        self.topo = self.space.topo
         self.n_steps = int(n_steps)
         self.mu, self.lam = float(mu), float(lam)
-        self._integrability = Integrability(self.topo)
+        self._integrability = self.space.constraints()
         zA, zB = nric_map(A, self.topo).detach(), nric_map(B, self.topo).detach()
         batch = A.shape[:-2]
         flat_A, flat_zA, flat_zB = A.reshape(-1, *A.shape[-2:]), zA.reshape(-1, zA.shape[-1]), zB.reshape(-1, zA.shape[-1])
@@ -394,7 +462,7 @@ class DiscreteGeodesic(nn.Module):
         self._pair_weights = weights  # exact floats: the keys of _energies (the buffer follows .to(dtype))
         self.register_buffer("bending_weights", torch.tensor(weights, dtype=torch.float64).reshape(batch),
                              persistent=False)
-        self._energies = {w: ShellEnergy(self.topo, bending_weight=w, mu=mu, lam=lam) for w in set(weights)}
+        self._energies = {w: self.space.energy(w) for w in set(weights)}
         if len(self._energies) > 1:
             # Pairs of different sizes: W = W_mem + w_pair * W_bend, both parts batched over all pairs.
             self._split = (ShellEnergy(self.topo, bending_weight=0.0, mu=mu, lam=lam),
@@ -452,9 +520,6 @@ class DiscreteGeodesic(nn.Module):
 
         Returns the :class:`nric.optim.SolverResult` (a list of them for a batch); ``z_inner`` holds the solution.
         """
-        from ..optim import kkt_newton
-        from ..path import NRICPathProblem
-
         E2 = 2 * self.topo.n_edges
         zs = self.z_start.detach().cpu().double().reshape(-1, E2)
         ze = self.z_end.detach().cpu().double().reshape(-1, E2)
@@ -462,9 +527,8 @@ class DiscreteGeodesic(nn.Module):
         results, solved = [], []
         weights = self._pair_weights
         for k in range(zs.shape[0]):  # loop over pairs: one solve each
-            problem = NRICPathProblem(self.topo, self._energies[weights[k]], zs[k].numpy(), ze[k].numpy(),
-                                      self.n_steps, self._integrability)
-            result = kkt_newton(problem, problem.x_from_path(inner[k].numpy()), **solver_options)
+            problem = self.space.path_problem(zs[k].numpy(), ze[k].numpy(), self.n_steps, bending_weight=weights[k])
+            result = self.space.kkt_newton(problem, problem.x_from_path(inner[k].numpy()), **solver_options)
             solved.append(problem.path(result.x)[1:-1])
             results.append(result)
         Z = torch.stack(solved).reshape(self.z_inner.shape)
