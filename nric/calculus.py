@@ -231,7 +231,12 @@ class StepSolver:
         with torch.no_grad():
             d_prev = energy.derivatives(torch.from_numpy(z_prev), zc, order=1, check=False)
         g_prev = d_prev.grad_def.numpy()[free]
-        scale = max(float(np.abs(g_prev).max(initial=0.0)), float(abs(d_prev.value)), 1e-300)
+        # The residual is relative to the gradient of the step; a step of (nearly) zero velocity has none, so the
+        # scale is at least the gradient of a strain of 1e-4 (membrane ~ mu * length * strain, bending ~ weight *
+        # angle change), which keeps the test above the rounding level of the residual.
+        mean_length = float(np.mean(z_cur[: self.topo.n_edges]))
+        floor = 1e-4 * (energy.membrane_weight * energy.mu * mean_length + energy.bending_weight)
+        scale = max(float(np.abs(g_prev).max(initial=0.0)), floor, 1e-300)
         if not np.all(np.isfinite(g_prev)):
             return z_cur, None, {"iterations": 0, "optimality": np.inf, "violation": np.inf, "converged": False,
                                  "message": "the two given shapes have no finite energy (a triangle collapsed)",

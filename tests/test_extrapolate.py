@@ -107,6 +107,16 @@ def test_extrapolation_beyond_the_geodesic_continues_it_smoothly(plate):
     assert jumps.max() <= 1.5 * jumps.min()  # no frame jumps out of the sequence
 
 
+def test_zero_velocity_and_a_rigid_motion_stay_at_the_shape(plate):
+    """A1 = A (no velocity) or a rigid motion of A (the same NRIC): every shape is A's, up to its placement."""
+    space, A = plate["space"], plate["A"]
+    for A1 in (A, A @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T + 0.5):
+        res = space.extrapolate(A, A1, 3)
+        assert res.success, res.message
+        assert np.abs(res.z - res.z[0]).max() <= 1e-12
+        assert all(_vertex_error(V, A, plate["diag"]) <= BOUND for V in res.vertices)
+
+
 # ---------------------------------------------------------------------------------------------- step internals
 def test_redundant_conditions_are_six_per_closed_component_and_the_rest_independent():
     V_oct, F_oct = shapes.octahedron()
