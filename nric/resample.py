@@ -28,12 +28,13 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from .errors import NRICError
+from .errors import ConvergenceWarning, NRICError
 
 __all__ = ["MODES", "ResampleResult", "resample"]
 
@@ -232,6 +233,8 @@ def resample(space, path, n_frames: int, *, mode: str = "exact", error: bool = F
         message = (f"{N} frames from {K + 1} shapes: {int(at_node.sum())} nodes, {len(inner)} by {what}"
                    if len(inner) else f"{N} frames from {K + 1} shapes: every frame is a node")
     timing["total"] = time.perf_counter() - t0
+    if not success:
+        warnings.warn(f"resample: {message}", ConvergenceWarning, stacklevel=3)
     return ResampleResult(
         vertices=frames, z=Zf, times=np.arange(N) / (N - 1), nodes=nodes, mode=mode, n_steps=K,
         path_energy=_fine_energy(energy, Zf), success=bool(success), message=message, wall_time_s=timing,

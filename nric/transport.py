@@ -20,8 +20,9 @@ textbook ladder reflects once more, through ``z_{k+1}``, to get ``+v`` back; ref
 through the next midpoint is the same rung applied to ``-v``, exactly (the tip of ``-v`` *is* that shape), so
 the reflections through the nodes are left out and only one, through the last node, is added when the number
 of rungs is odd. That halves the cost: one midpoint and one reflection per segment. The pole ladder is exact in
-symmetric spaces and of third order otherwise (Pennec 2018); for tips at distance ``eps`` the transported
-difference is linear in ``v`` up to ``O(eps)``.
+symmetric spaces and of third order otherwise (Pennec 2018). An NRIC difference ``v`` is carried as the two
+tips ``z_0 +- eps v`` (the midpoints are shared) and returned as their central difference over ``2 eps``: linear
+in ``v`` up to ``O(eps^2)``.
 
 Segments whose ends have the same NRIC (equal to rounding, as :func:`nric.region.region_of_change` counts them:
 equal shapes or a rigid motion apart) are not rungs: transport along them is the identity. So transport along a
@@ -47,18 +48,21 @@ Rumpf, Wirth. Variational time discretization of geodesic calculus. IMA J. Numer
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
-from .errors import NRICError
+from .errors import ConvergenceWarning, NRICError
 
 __all__ = ["TransferResult", "TransportResult", "reflect", "shoot", "transfer", "transport"]
 
-# Default size of a variation's tip: its largest change of a length (relative to the mean edge length) or of an
-# angle (radians). The transported difference is linear in v to O(eps); the Newton error enters as 1e-14 / eps.
-DEFAULT_EPS = 1e-4
+# Default size of a variation's tips: their largest change of a length (relative to the mean edge length) or of
+# an angle (radians). The central difference of the two tips is linear in v to O(eps^2); a reflection's rounding
+# floor, relative to its gradient scale, is about 1e-14 / eps (measured on a 4 x 4 sheet and the plate: 1.2e-12
+# and 2.6e-13 at 1e-2, 1.3e-10 and 2.0e-11 at 1e-4), against the step's tolerance 1e-10.
+DEFAULT_EPS = 1e-2
 
 
 @dataclass
@@ -230,13 +234,15 @@ class TransportResult:
     Attributes
     ----------
     vertices : (n_vertices, 3) float64 array
-        The transported tip: a shape near the path's last shape (rigidly fitted to it).
+        The transported tip (of ``z_0 + eps v`` for a difference): a shape near the path's last shape, rigidly
+        fitted to it.
     z : (2 * n_edges,) float64 array
         Its NRIC.
     variation : (2 * n_edges,) float64 array
-        ``(z - z_K) / eps``: the transported NRIC difference at the path's last shape.
+        The transported NRIC difference at the path's last shape: ``(p_+ - p_-) / (2 eps)`` of the tips
+        ``z_0 +- eps v`` carried, or ``z - z_K`` for a variation given as a shape.
     eps : float
-        The scale of the tip (1 for a variation given as a shape).
+        The scale of the tips (1 for a variation given as a shape).
     tips : (n_steps + 1, 2 * n_edges) float64 array
         The tip carried at every shape of the path; ``signs[k]`` says whether it is that of ``+v`` or ``-v``
         there (the ladder alternates, see :mod:`nric.transport`), the last one is always ``+v``.
@@ -274,7 +280,7 @@ class TransportResult:
 
 
 def _tip_of(space, Z0, V0, variation, eps):
-    """``(tip z, eps)`` of a variation: a shape (its NRIC, eps 1) or an NRIC difference (``z_0 + eps v``)."""
+    """``(tips, eps)`` of a variation: a shape (its NRIC, eps 1) or an NRIC difference (``z_0 +- eps v``)."""
     topo = space.topo
     E = topo.n_edges
     v = np.asarray(variation, np.float64)
@@ -283,7 +289,7 @@ def _tip_of(space, Z0, V0, variation, eps):
             raise NRICError("variation: the shape's positions must be finite")
         zt = space.nric(v)
         zt[E:] = Z0[E:] + np.angle(np.exp(1j * (zt[E:] - Z0[E:])))  # the dihedrals nearest the path's first shape
-        return zt, 1.0
+        return [zt], 1.0
     if v.shape != (2 * E,):
         raise NRICError(f"variation: expected an NRIC difference of shape ({2 * E},) or a shape "
                         f"({topo.n_vertices}, 3), got {v.shape}")
@@ -294,9 +300,12 @@ def _tip_of(space, Z0, V0, variation, eps):
     size = max(float(np.abs(v[:E]).max(initial=0.0)) / float(np.mean(Z0[:E])), float(np.abs(v[E:]).max(initial=0.0)))
     if eps is None:
         eps = DEFAULT_EPS / size if size > 0 else 1.0
-    elif not (isinstance(eps, (int, float, np.floating)) and np.isfinite(eps) and eps > 0):
+    elif isinstance(eps, bool) or not (isinstance(eps, (int, float, np.floating)) and np.isfinite(eps) and eps > 0):
         raise NRICError(f"eps must be a positive number, got {eps!r}")
-    return Z0 + float(eps) * v, float(eps)
+    eps = float(eps)
+    if size == 0:
+        return [Z0.copy()], eps
+    return [Z0 + eps * v, Z0 - eps * v], eps
 
 
 def transport(space, path, variation, *, eps=None, bending_weight=None, bending_ratio=None) -> TransportResult:
@@ -308,11 +317,17 @@ def transport(space, path, variation, *, eps=None, bending_weight=None, bending_
     path : InterpolationResult or (n_steps + 1, n_vertices, 3) float array
         The path (a geodesic gives parallel transport; the ladder takes any path, segment by segment).
     variation : (2 * n_edges,) or (n_vertices, 3) float array
-        An NRIC difference ``v`` at the path's first shape (carried as the tip ``z_0 + eps v`` and rescaled by
-        ``1 / eps``), or a shape: the tip itself (``eps = 1``, a finite variation).
+        An NRIC difference ``v`` at the path's first shape, or a shape: the tip itself (``eps = 1``, a finite
+        variation). A difference is carried as the two tips ``z_0 +- eps v`` (sharing the midpoints) and the
+        result is their central difference ``(p_+ - p_-) / (2 eps)``: linear in ``v`` up to ``O(eps^2)``.
+        It should be tangent to the integrable NRIC at ``z_0`` (a difference of nearby meshes' NRIC, a
+        geodesic's step): the carried tips are integrable, so a normal part is not carried.
     eps : float, optional
-        Scale of the tip of an NRIC difference; default such that the tip changes no length by more than
-        ``1e-4`` of the mean edge length and no angle by more than ``1e-4`` radians.
+        Scale of the tips of a difference; default such that they change no length by more than ``1e-2`` of the
+        mean edge length and no angle by more than ``1e-2`` radians. Each reflection is solved to the
+        Euler-Lagrange residual ``1e-10`` relative to its own gradient scale, which shrinks with ``eps``: its
+        rounding floor is about ``1e-14 / eps`` (measured), so tips much below ``1e-4`` stall with
+        ``success=False``. A tip equal to ``z_0`` to rounding is no variation.
     bending_weight, bending_ratio : float, optional
         The energy: default that of the InterpolationResult, else resolved from the path's ends.
 
@@ -323,79 +338,115 @@ def transport(space, path, variation, *, eps=None, bending_weight=None, bending_
     t0 = time.perf_counter()
     _check_simply_connected(space, "transport")
     V, Z, settings = _path_arrays(space, path, bending_weight, bending_ratio)
-    tip, eps = _tip_of(space, Z[0], V[0], variation, eps)
-    return _ladder(space, V, Z, settings, tip, eps, t0)
+    tips, eps = _tip_of(space, Z[0], V[0], variation, eps)
+    return _ladder(space, V, Z, settings, tips, eps, t0, warn=True)
 
 
-def _ladder(space, V, Z, settings, tip, eps, t0):
-    """The pole ladder of tip ``tip`` (NRIC) along the path ``V``, ``Z`` (see :func:`transport`)."""
-    from .calculus import StepSolver
+class _Ladder:
+    """The rungs of one path: the midpoints of its segments, each solved once and shared by every tip carried."""
 
-    stepper = StepSolver(space, space.energy(settings["bending_weight"], settings["mu"], settings["lambda"]))
-    K = len(Z) - 1
-    tips = np.empty_like(Z)
-    signs = np.ones(K + 1, np.int64)
-    # A tip equal to the first shape to rounding is no variation: the shape itself (its steps would be below the
-    # precision the reflections can resolve).
-    tips[0] = Z[0] if _same_shape(space, tip, Z[0], V[0], V[0]) else tip
-    sign, n_rungs, n_refl, iters = 1, 0, 0, 0
-    success, message = True, ""
-    t_mid = 0.0
-    for k in range(K):  # loop over segments: one rung each
-        if _same_shape(space, Z[k], Z[k + 1], V[k], V[k + 1]):
-            tips[k + 1], signs[k + 1] = tips[k] - Z[k] + Z[k + 1], sign  # the identity across a constant segment
-            continue
-        n_rungs += 1
-        if np.array_equal(tips[k], Z[k]):
-            # The reflection of a segment's first shape through the midpoint solved for that segment is its
-            # second shape, by construction of the midpoint: no midpoint needed.
-            tips[k + 1], sign = Z[k + 1], -sign
-            signs[k + 1] = sign
-            continue
-        tm = time.perf_counter()
-        mid = space.interpolate(V[k], V[k + 1], 2, bending_weight=settings["bending_weight"], mu=settings["mu"],
-                                lam=settings["lambda"])
-        t_mid += time.perf_counter() - tm
-        if not mid.success:
-            success, message = False, f"segment {k}: the midpoint did not converge: {mid.message}"
-            tips[k + 1:] = tips[k]
-            break
-        step = reflect(space, tips[k], mid.z[1], stepper=stepper)
-        n_refl += 1
-        iters += step.iterations
-        tips[k + 1], sign = step.q, -sign
-        signs[k + 1] = sign
-        if not step.success:
-            success, message = False, f"segment {k}: {step.message}"
-            tips[k + 2:] = step.q
-            break
-    end = tips[-1]
-    if success and sign < 0:
-        # An odd number of rungs leaves the tip of -v: one reflection through the last shape gives +v.
-        if np.array_equal(end, Z[-1]):
-            end = Z[-1].copy()
-        else:
-            step = reflect(space, end, Z[-1], stepper=stepper)
-            n_refl += 1
-            iters += step.iterations
-            end = step.q
-            if not step.success:
-                success, message = False, f"the last reflection: {step.message}"
+    def __init__(self, space, V, Z, settings):
+        from .calculus import StepSolver
+
+        self.space, self.V, self.Z, self.settings = space, V, Z, settings
+        self.stepper = StepSolver(space, space.energy(settings["bending_weight"], settings["mu"],
+                                                      settings["lambda"]))
+        K = len(Z) - 1
+        self.constant = [_same_shape(space, Z[k], Z[k + 1], V[k], V[k + 1]) for k in range(K)]
+        self.n_rungs = K - sum(self.constant)
+        self._midpoints = {}
+        self.t_midpoints = 0.0
+        self.n_reflections = self.iterations = 0
+
+    def midpoint(self, k):
+        """``(z, None)`` of segment ``k``'s 2-step geodesic midpoint, or ``(None, message)``."""
+        if k not in self._midpoints:
+            tm = time.perf_counter()
+            s = self.settings
+            mid = self.space.interpolate(self.V[k], self.V[k + 1], 2, bending_weight=s["bending_weight"],
+                                         mu=s["mu"], lam=s["lambda"])
+            self.t_midpoints += time.perf_counter() - tm
+            self._midpoints[k] = (mid.z[1], None) if mid.success else \
+                (None, f"segment {k}: the midpoint did not converge: {mid.message}")
+        return self._midpoints[k]
+
+    def reflect(self, p, m):
+        step = reflect(self.space, p, m, stepper=self.stepper)
+        self.n_reflections += 1
+        self.iterations += step.iterations
+        return step
+
+    def carry(self, tip):
+        """``(tips, signs, message)`` of one tip at the first shape; ``message`` None on success."""
+        Z, V = self.Z, self.V
+        K = len(Z) - 1
+        tips = np.empty_like(Z)
+        signs = np.ones(K + 1, np.int64)
+        # A tip equal to the first shape to rounding is no variation: the shape itself (its steps would be below
+        # the precision the reflections can resolve).
+        tips[0] = Z[0] if _same_shape(self.space, tip, Z[0], V[0], V[0]) else tip
         sign = 1
-    tips[-1], signs[-1] = end, 1
+        for k in range(K):  # loop over segments: one rung each
+            if self.constant[k]:
+                tips[k + 1], signs[k + 1] = tips[k] - Z[k] + Z[k + 1], sign  # the identity across the segment
+                continue
+            sign = -sign
+            signs[k + 1] = sign
+            if np.array_equal(tips[k], Z[k]):
+                # The reflection of a segment's first shape through the midpoint solved for that segment is its
+                # second shape, by construction of the midpoint: no midpoint needed.
+                tips[k + 1] = Z[k + 1]
+                continue
+            m, failure = self.midpoint(k)
+            if failure is not None:
+                tips[k + 1:] = tips[k]
+                return tips, signs, failure
+            step = self.reflect(tips[k], m)
+            tips[k + 1] = step.q
+            if not step.success:
+                tips[k + 2:] = step.q
+                return tips, signs, f"segment {k}: {step.message}"
+        if sign < 0 and not np.array_equal(tips[-1], Z[-1]):
+            # An odd number of rungs leaves the tip of -v: one reflection through the last shape gives +v.
+            step = self.reflect(tips[-1], Z[-1])
+            tips[-1] = step.q
+            if not step.success:
+                return tips, signs, f"the last reflection: {step.message}"
+        signs[-1] = 1
+        return tips, signs, None
+
+
+def _ladder(space, V, Z, settings, tips0, eps, t0, warn=False):
+    """The pole ladder of the tips ``tips0`` (one, or ``z_0 +- eps v``) along the path ``V``, ``Z``."""
+    ladder = _Ladder(space, V, Z, settings)
+    carried = []
+    failure = None
+    for tip in tips0:  # loop over tips (one, or the two of a central difference)
+        tips, signs, failure = ladder.carry(tip)
+        carried.append(tips)
+        if failure is not None:
+            break
+    tips = carried[0]
+    end = tips[-1]
+    variation = (carried[0][-1] - carried[1][-1]) / (2 * eps) if len(carried) == 2 else (end - Z[-1]) / eps
     t_solve = time.perf_counter()
     placed, ok = _place_like(space, end, V[-1])
+    success, message = failure is None, failure or ""
     if not ok and success:
         success, message = False, "the transported tip could not be reconstructed"
+    K = len(Z) - 1
     if success:
-        message = (f"pole ladder: {n_rungs} rungs of {K} segments, {n_refl} reflections, {iters} Newton iterations"
-                   if n_rungs else f"the path is constant ({K} segments with equal ends): transport is the identity")
+        message = (f"pole ladder: {ladder.n_rungs} rungs of {K} segments, {len(tips0)} tips, "
+                   f"{ladder.n_reflections} reflections, {ladder.iterations} Newton iterations" if ladder.n_rungs else
+                   f"the path is constant ({K} segments with equal ends): transport is the identity")
     t_end = time.perf_counter()
+    if warn and not success:
+        warnings.warn(f"transport: {message}", ConvergenceWarning, stacklevel=3)
     return TransportResult(
-        vertices=placed, z=end, variation=(end - Z[-1]) / eps, eps=eps, tips=tips, signs=signs, success=success,
-        message=message, n_rungs=n_rungs, n_reflections=n_refl, iterations=iters,
-        wall_time_s={"midpoints": t_mid, "reflections": t_solve - t0 - t_mid, "reconstruction": t_end - t_solve,
-                     "total": t_end - t0},
+        vertices=placed, z=end, variation=variation, eps=eps, tips=tips, signs=signs, success=success,
+        message=message, n_rungs=ladder.n_rungs, n_reflections=ladder.n_reflections, iterations=ladder.iterations,
+        wall_time_s={"midpoints": ladder.t_midpoints, "reflections": t_solve - t0 - ladder.t_midpoints,
+                     "reconstruction": t_end - t_solve, "total": t_end - t0},
         settings={k: settings[k] for k in ("bending_weight", "bending_weight_source", "bending_ratio", "mu",
                                            "lambda")})
 
@@ -493,7 +544,7 @@ def transfer(space, A, B, C, n_steps: int, *, bending_weight=None, bending_ratio
         tip = ab.z[1].copy()
         if _same_shape(space, tip, ab.z[0], A, B):  # B is A moved rigidly: no deformation to carry
             tip = Z_ac[0].copy()
-        tr = _ladder(space, V_ac, Z_ac, s_ac, tip, 1.0, time.perf_counter())
+        tr = _ladder(space, V_ac, Z_ac, s_ac, [tip], 1.0, time.perf_counter())
     t_tr = time.perf_counter()
     zC = space.nric(C)
     if tr is not None and not tr.success:
@@ -526,6 +577,8 @@ def transfer(space, A, B, C, n_steps: int, *, bending_weight=None, bending_ratio
         message = (f"A -> B and A -> C geodesics ({K} steps), pole ladder ({tr.n_rungs} rungs), "
                    f"shot {K} steps from C")
     t_end = time.perf_counter()
+    if not success:
+        warnings.warn(f"transfer: {message}", ConvergenceWarning, stacklevel=3)
     return TransferResult(
         vertices=frames[-1].copy(), z=Z[-1].copy(), path=frames, path_z=Z, n_steps=K,
         path_energy_ab=float(ab.path_energy), path_energy_cd=float(K * wcd.sum()),

@@ -90,16 +90,20 @@ def test_transport_of_the_velocity_along_its_geodesic(sheet):
     assert errors[1] < 0.7 * errors[0]  # halves with K (measured 1.1e-3, 6.4e-4)
 
 
-def test_transport_is_linear_to_order_eps(sheet, path_ac):
+def test_transport_is_linear_to_order_eps_squared(sheet, path_ac):
     space = sheet["space"]
     ab = space.interpolate(sheet["A"], sheet["B"], 3)
     v = ab.z[1] - ab.z[0]
     one = space.transport(path_ac, v)
-    two = space.transport(path_ac, 2 * v)  # the default eps halves: the same tip
+    two = space.transport(path_ac, 2 * v)  # the default eps halves: the same tips
     small = space.transport(path_ac, v, eps=one.eps / 10)
+    for result in (one, two, small):
+        assert result.success, result.message
+        assert result.n_reflections == 8  # 3 rungs and the last reflection, for each of the two tips
     scale = np.abs(one.variation).max()
-    assert np.abs(two.variation - 2 * one.variation).max() < 1e-6 * scale
-    assert np.abs(small.variation - one.variation).max() < 1e-3 * scale
+    assert np.abs(two.variation - 2 * one.variation).max() < 1e-12 * scale
+    # Central differences: eps^2 (measured 4.6e-6 between tips of 1e-2 and 1e-3).
+    assert np.abs(small.variation - one.variation).max() < 5e-5 * scale
     # The carried variation is tangent at the last shape: its tip is integrable.
     G = space.constraints().values(torch.from_numpy(one.z)).numpy()
     assert np.abs(G).max() < 1e-11
@@ -213,3 +217,21 @@ def test_closed_surface(sheet):
     result = space.transfer(V, B, C, 2)
     assert result.success, result.message
     assert result.transport.n_reflections == 2 and result.max_integrability_violation < 1e-11
+
+
+def test_a_geodesic_that_does_not_converge_is_reported(tmp_path, capsys, sheet):
+    from nric.errors import ConvergenceWarning
+
+    with pytest.warns(ConvergenceWarning, match="transfer: the geodesic A -> B did not converge"):
+        result = sheet["space"].transfer(sheet["A"], sheet["B"], sheet["C"], 3, max_iter=1)
+    assert not result.success and result.transport is None
+    assert np.all(np.isfinite(result.vertices))
+    paths = []
+    for name in "ABC":
+        paths.append(tmp_path / f"{name}.ply")
+        save_mesh(paths[-1], sheet[name], sheet["F"])
+    code, _, err = run(capsys, "transfer", *paths, "--steps", 3, "--out", tmp_path / "D.ply", "--max-iter", 1)
+    assert code == 1, err
+    assert "did not converge" in err
+    report = json.loads((tmp_path / "D.json").read_text())
+    assert report["success"] is False and (tmp_path / "D.ply").is_file()
