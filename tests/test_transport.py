@@ -219,6 +219,7 @@ def test_closed_surface(sheet):
     assert result.transport.n_reflections == 2 and result.max_integrability_violation < 1e-11
 
 
+@pytest.mark.filterwarnings("ignore:interpolate. no convergence")  # the geodesic's own warning, expected
 def test_a_geodesic_that_does_not_converge_is_reported(tmp_path, capsys, sheet):
     from nric.errors import ConvergenceWarning
 
