@@ -202,7 +202,7 @@ def test_bending_weight_of_several_shapes(poses):
     w_r, how_r = resolve_shapes_bending_weight(many, edges, bending_ratio_=0.1)
     assert how_r == "from bending_ratio" and shapes_bending_ratio(w_r, many, edges) == pytest.approx(0.1, 1e-12)
     t, _ = resolve_shapes_bending_weight([torch.tensor(S, requires_grad=True) for S in many], edges)
-    assert float(t) == pytest.approx(w, 1e-14) and t.requires_grad
+    assert float(t.detach()) == pytest.approx(w, 1e-14) and t.requires_grad
     with pytest.raises(NRICError, match="not both"):
         resolve_shapes_bending_weight(many, edges, 1e-3, 0.1)
     with pytest.raises(NRICError, match="at least one shape"):
@@ -279,3 +279,90 @@ def test_cli_mean_refuses_other_connectivity(tmp_path, poses, capsys):
     assert main(["mean", str(a), str(b), "--out", str(tmp_path / "m.ply")]) == 2
     assert "must share connectivity" in capsys.readouterr().err
     assert not (tmp_path / "m.ply").exists()
+
+
+# ------------------------------------------------------------------------------------------------ torch
+@pytest.fixture(scope="module")
+def sheets():
+    """Three rolled 3 x 3 sheets, jittered (one interior vertex: a non-singular KKT matrix)."""
+    V, F = shapes.grid(3, 3)
+    P = np.stack([shapes.roll(V, a) for a in (0.2, 0.5, 0.8)])
+    return P + 0.01 * np.random.default_rng(0).standard_normal(P.shape), F
+
+
+def test_nn_elastic_mean_is_the_librarys(sheets, poses):
+    from nric.nn import ElasticMean, elastic_mean
+
+    for P, F in (sheets, (np.stack(poses[0][:3]), poses[1])):
+        z = elastic_mean(torch.from_numpy(P), F)
+        assert np.abs(z.numpy() - ShapeSpace(F).mean(P).z).max() <= 1e-9
+    P, F = sheets
+    w = np.array([0.5, 0.2, 0.3])
+    z_w = ElasticMean(F)(torch.from_numpy(P), torch.from_numpy(w))
+    assert np.abs(z_w.numpy() - ShapeSpace(F).mean(P, w).z).max() <= 1e-9
+    # A batch equals a loop; NRIC inputs need a bending weight and then give the same mean.
+    batch = torch.from_numpy(np.stack([P, P[::-1]]))
+    zb = elastic_mean(batch, F)
+    assert zb.shape == (2, z_w.shape[-1]) and (zb[0] - zb[1]).abs().max() <= 1e-9
+    topo = nric.Topology.from_faces(F)
+    Z = torch.from_numpy(to_nric(P, topo))
+    with pytest.raises(ValueError, match="bending_weight= or bending_ratio="):
+        elastic_mean(Z, F)
+    assert (elastic_mean(Z, F, bending_weight=1e-3) - zb[0]).abs().max() <= 1e-9
+    z32 = elastic_mean(torch.from_numpy(P).float(), F)
+    assert z32.dtype == torch.float32 and (z32.double() - zb[0]).abs().max() <= 1e-5
+    with pytest.raises(ValueError, match=r"weights: expected shape \(\.\.\., 3\)"):
+        elastic_mean(torch.from_numpy(P), F, torch.ones(2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="inputs: expected"):
+        elastic_mean(torch.zeros(3, 5, 3, dtype=torch.float64), F)
+
+
+def test_nn_gradcheck_in_positions_and_weights(sheets):
+    """torch.autograd.gradcheck (finite differences of re-solved means) in the weights and in three directions of
+    one input's positions."""
+    from nric.nn import elastic_mean
+
+    P, F = sheets
+    Pt = torch.from_numpy(P)
+    # Two random projections of z: every entry of the Jacobian is still checked against the differences.
+    U = torch.from_numpy(np.random.default_rng(7).standard_normal((2, 2 * nric.Topology.from_faces(F).n_edges)))
+    w = torch.tensor([0.2, 0.3, 0.5], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda w_: U @ elastic_mean(Pt, F, w_), (w,), rtol=1e-5, atol=1e-8)
+    D = torch.from_numpy(np.random.default_rng(1).standard_normal((3, *P.shape[1:])))
+    a = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+
+    def moved(a_):
+        first = Pt[0] + torch.einsum("k,kvj->vj", a_, D)
+        return U @ elastic_mean(torch.cat([first[None], Pt[1:]]), F)
+
+    assert torch.autograd.gradcheck(moved, (a,), rtol=1e-5, atol=1e-8)
+
+
+@pytest.mark.slow
+def test_nn_gradcheck_every_coordinate(sheets):
+    from nric.nn import elastic_mean
+
+    P, F = sheets
+    Pt = torch.from_numpy(P)
+    a = Pt[0].clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda a_: elastic_mean(torch.stack([a_, Pt[1], Pt[2]]), F), (a,), rtol=1e-5,
+                                    atol=1e-8)
+
+
+def test_nn_closed_surface_and_size_dependent_weight(poses):
+    """A closed surface (six redundant constraints) in millimetres (the default weight depends on the inputs):
+    directional derivatives against central differences of re-solved means."""
+    from nric.nn import elastic_mean
+
+    P, F = poses
+    X = torch.tensor(100 * np.stack(P[:3]), requires_grad=True)
+    z = elastic_mean(X, F)
+    w = torch.randn(z.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    (g,) = torch.autograd.grad((w * z).sum(), X)
+    rng = np.random.default_rng(6)
+    h = 1e-5
+    for _ in range(2):  # random directions
+        d = torch.from_numpy(rng.standard_normal(X.shape))
+        with torch.no_grad():
+            fd = (float((w * elastic_mean(X + h * d, F)).sum()) - float((w * elastic_mean(X - h * d, F)).sum())) / (2 * h)
+        assert abs(fd - float((g * d).sum())) <= 1e-5 * abs(fd)

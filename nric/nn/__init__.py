@@ -38,6 +38,7 @@ factorisations: they compute on the CPU in float64 and copy the result back (dif
 from .admissible import admissible_lengths, length_box, length_parameters
 from .decoder import NRICDecoder
 from .geodesic import GeodesicPath, geodesic_path
+from .mean import ElasticMean, elastic_mean
 from .modules import DiscreteGeodesic, IntegrabilityModule, NRICMap, NRICShape, ShellEnergyModule
 from .calculus import extrapolate  # the discrete exponential map, differentiable in its two shapes
 
