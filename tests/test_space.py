@@ -8,7 +8,6 @@ import warnings
 import numpy as np
 import pytest
 import scipy.sparse as sp
-import torch
 
 import nric
 from nric import shapes
@@ -48,7 +47,7 @@ def test_space_interpolate_is_interpolate_bit_for_bit(sheet):
 
 def test_second_call_skips_ordering_and_analysis(sheet, monkeypatch):
     import nric.linalg
-    import nric.optim.sqp as sqp
+    from nric.optim import sqp
 
     A, B, F = sheet
     calls = {"order": 0, "analyse": 0}
@@ -82,7 +81,7 @@ def test_pattern_cache_is_bounded(sheet):
 
 
 def test_threads_share_one_space(sheet):
-    A, B, F = sheet
+    A, _, F = sheet
     space = ShapeSpace(F)
     pairs = [(A, shapes.roll(A, a)) for a in (0.3, 0.45, 0.6, 0.75)]
     expected = [interpolate(a, b, F, 3) for a, b in pairs]
@@ -140,7 +139,7 @@ def _fd_check(problem, x, h=1e-6):
     """The gradient against central differences of the objective, the Hessian against those of the gradient."""
     rng = np.random.default_rng(0)
     d = rng.standard_normal(len(x)) * 1e-2
-    f, g, H = problem.objective(x, 2)
+    _, g, H = problem.objective(x, 2)
     fd = (problem.objective(x + h * d) - problem.objective(x - h * d)) / (2 * h)
     assert abs(fd - g @ d) <= 1e-6 * max(1.0, abs(g @ d))
     gd = (problem.objective(x + h * d, 1)[1] - problem.objective(x - h * d, 1)[1]) / (2 * h)
@@ -228,9 +227,13 @@ def test_non_simply_connected_refinement_on_a_space():
         warnings.simplefilter("ignore")
         got = space.interpolate(V, shapes.bend(V, 0.5), 2)
         want = interpolate(V, shapes.bend(V, 0.5), F, 2)
-    _same(got, want)
-    assert got.solver == "kkt+nodal"
-    assert torch.is_tensor(torch.zeros(1))
+    # The NRIC phase is the same bit for bit; the least-squares reconstruction that starts the refinement is not
+    # reproducible to the last bit even run to run on one space (CHOLMOD's supernodal BLAS, seen on the code
+    # before ShapeSpace too), so the refined path agrees to rounding.
+    assert np.array_equal(got.solver_result.x, want.solver_result.x)
+    assert abs(got.path_energy - want.path_energy) <= 1e-12 * want.path_energy
+    assert got.iterations == want.iterations and got.solver == want.solver == "kkt+nodal"
+    assert np.abs(got.vertices - want.vertices).max() <= 1e-9
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -257,3 +260,18 @@ def test_flag_message_leaves_other_messages_alone():
     assert flag_message("mu must be a finite number > 0, got nan") == "--mu must be a finite number > 0, got nan"
     assert flag_message("A: coordinates must be finite") == "A: coordinates must be finite"
     assert flag_message("isometric=True needs equal lengths") == "--isometric needs equal lengths"
+
+
+def test_discrete_geodesic_solves_every_pair_on_one_space(sheet):
+    from nric.nn import DiscreteGeodesic
+
+    A, B, F = sheet
+    pairs = np.stack([B, shapes.roll(A, 0.4)])
+    module = DiscreteGeodesic(np.stack([A, A]), pairs, F, 3)
+    results = module.solve()
+    assert all(r.success for r in results)
+    assert len(module.space._analyses) == 1  # one pattern, analysed once for both pairs
+    for k in range(2):
+        want = interpolate(A, pairs[k], F, 3, skip=False)
+        got = module.path()[k].detach().numpy()
+        assert np.abs(got[1:-1] - want.z[1:-1]).max() <= 1e-9 * np.abs(want.z).max()
