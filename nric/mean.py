@@ -312,7 +312,9 @@ def space_mean(space, shapes, weights=None, *, bending_weight=None, bending_rati
     topo = space.topo
     mu = space.mu if mu is None else mu
     lam = space.lam if lam is None else lam
-    n_inputs = len(shapes) if hasattr(shapes, "__len__") else 0
+    if not isinstance(shapes, np.ndarray):
+        shapes = list(shapes)  # any sequence or iterable of positions
+    n_inputs = len(shapes)
     w = check_mean_options(n_inputs, weights=weights, start=start, placement=placement,
                            bending_weight=bending_weight, bending_ratio=bending_ratio, mu=mu, lam=lam, tol=tol,
                            max_iter=max_iter, max_time=max_time)
