@@ -14,6 +14,9 @@ The KKT linear algebra (stabilised Cholesky factor, MINRES on the Schur compleme
 redundant constraints of a closed surface, iterative refinement) is the geodesic's, shared. The system is one
 shape's size whatever the number of inputs. Double backward goes through :mod:`nric.nn.implicit`.
 
+On meshes that are not simply connected (annuli, tori) this is the NRIC mean under vertex integrability, the
+start of :meth:`nric.ShapeSpace.mean`'s refinement in positions, which is not differentiated here.
+
 Everything runs on the CPU in float64 (scipy's sparse factorisations): inputs of other dtypes and devices are
 copied there and the result copied back, differentiably.
 """
