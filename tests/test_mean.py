@@ -103,6 +103,12 @@ def test_mean_invariant_under_permutation_and_rigid_motions(mean, poses):
     assert rigid.settings["bending_weight"] == mean.settings["bending_weight"]
     assert np.abs(rigid.z - mean.z).max() <= 1e-10
     assert abs(rigid.energy - mean.energy) <= 1e-10 * mean.energy
+    # Outside the unit-size band a bending ratio (mean edge lengths) keeps that for any size; the default weight
+    # would follow the inputs' axis-aligned boxes there, as interpolate's does.
+    large = space.mean([100 * V for V in P], bending_ratio=0.05)
+    large_moved = space.mean([100 * V for V in moved], bending_ratio=0.05)
+    assert large.settings["bending_weight"] == pytest.approx(large_moved.settings["bending_weight"], rel=1e-13)
+    assert np.abs(large_moved.z - large.z).max() <= 1e-8 * 100
     # All inputs moved by one rigid motion: the mean moves with them.
     R, t = _rotation(20), np.array([0.2, 0.1, -3.0])
     together = space.mean([V @ R + t for V in P])
