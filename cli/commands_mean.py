@@ -37,7 +37,7 @@ def add_parsers(subparsers) -> None:
         epilog="exit code 1: the solver reported success=False (the mean and the report are still written).",
     )
     p.add_argument("meshes", metavar="MESH", type=Path, nargs="+", help="input meshes (same connectivity)")
-    p.add_argument("--out", "-o", dest="out", type=Path, required=True,
+    p.add_argument("--out", "-o", dest="out", type=Path, required=True, metavar="MEAN.ply",
                    help="mean mesh to write (.ply, .obj or .off)")
     p.add_argument("--weights", type=float, nargs="+", default=None, metavar="W",
                    help="one weight per input, used as given (finite, >= 0, at least one > 0; default 1/n each)")
