@@ -126,7 +126,7 @@ class MeanResult:
             "solver": "kkt",
             "n_inputs": self.n_inputs,
             "n_vertices": int(self.vertices.shape[0]),
-            "n_edges": int(len(self.z) // 2),
+            "n_edges": len(self.z) // 2,
             "n_faces": int(len(self.faces)),
             "weights": _floats(self.weights),
             "energy": float(self.energy),
@@ -175,9 +175,8 @@ def check_mean_options(n_inputs: int, *, weights=None, start="average", placemen
             raise NRICError(f"weights must be one number per shape ({n_inputs}), got {len(w)}")
         if not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
             raise NRICError(f"weights must be finite and >= 0, at least one > 0, got {w.tolist()}")
-    if isinstance(start, str):
-        if start not in MEAN_STARTS:
-            raise NRICError(f"start must be one of {MEAN_STARTS} or positions (n_vertices, 3), got {start!r}")
+    if isinstance(start, str) and start not in MEAN_STARTS:
+        raise NRICError(f"start must be one of {MEAN_STARTS} or positions (n_vertices, 3), got {start!r}")
     if isinstance(placement, str):
         if placement not in MEAN_PLACEMENTS:
             raise NRICError(f"placement must be 'inputs' or the index of an input, got {placement!r}")

@@ -4,7 +4,6 @@ inputs, the KKT conditions checked independently of the solver, weights, bending
 from __future__ import annotations
 
 import json
-import warnings
 
 import numpy as np
 import pytest
@@ -222,7 +221,7 @@ def test_bending_weight_of_several_shapes(poses):
 
 
 def test_second_mean_of_a_pattern_reuses_the_analysis(poses, monkeypatch):
-    import nric.optim.sqp as sqp
+    from nric.optim import sqp
 
     P, F = poses
     calls = []
