@@ -87,6 +87,8 @@ class MeanResult:
     history : list of dict
         One record per solver iteration (``iteration``, ``f``, ``violation``, ``optimality``, ``time``).
     factorization_backend : str or None
+    solver : str
+        ``"kkt"``, or ``"kkt+nodal"`` where the NRIC mean was refined in vertex positions; None where no solve ran.
     """
 
     vertices: np.ndarray
@@ -108,6 +110,7 @@ class MeanResult:
     input_energies_bending: np.ndarray | None = None
     history: list = field(default_factory=list)
     factorization_backend: str | None = None
+    solver: str = "kkt"
 
     def __post_init__(self):
         if self.factorization_backend is None and self.solver_result is not None:
@@ -123,7 +126,7 @@ class MeanResult:
 
         return _finite_or_null({
             "method": "elastic-mean",
-            "solver": "kkt",
+            "solver": self.solver,
             "n_inputs": self.n_inputs,
             "n_vertices": int(self.vertices.shape[0]),
             "n_edges": len(self.z) // 2,
@@ -408,7 +411,8 @@ def space_mean(space, shapes, weights=None, *, bending_weight=None, bending_rati
         wall_time_s={"setup": t_setup - t0, "optimisation": t_opt - t_setup, "reconstruction": t_rec - t_opt,
                      "total": time.perf_counter() - t0},
         settings=settings, solver_result=last, input_energies_membrane=parts["membrane"].numpy(),
-        input_energies_bending=parts["bending"].numpy(), history=history)
+        input_energies_bending=parts["bending"].numpy(), history=history,
+        solver=None if sres is None else ("kkt+nodal" if sres2 is not None else "kkt"))
 
 
 def elastic_mean(shapes, F, weights=None, **options) -> MeanResult:

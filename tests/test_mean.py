@@ -73,6 +73,7 @@ def test_mean_of_one_shape_repeated_is_that_shape(poses):
     moved = [V, V @ _rotation(1) + 0.3, V @ _rotation(2) - 1.0]  # the same shape, rigid motions apart
     skipped = space.mean(moved)
     assert skipped.success and skipped.iterations == 0 and "nothing to solve" in skipped.message
+    assert skipped.solver is None and skipped.report()["solver"] is None
     assert np.abs(skipped.z - to_nric(V, space.topo)).max() <= 1e-14
     on_input = space.mean(moved, placement=1)
     assert np.abs(on_input.vertices - moved[1]).max() <= 1e-12 * _diag(V)
@@ -238,7 +239,7 @@ def test_not_simply_connected_is_refined_in_positions():
     inputs = [shapes.bend(V, a) for a in (0.3, 0.6, 0.9)]
     with pytest.warns(UserWarning, match="not simply connected"):
         r = ShapeSpace(F).mean(inputs)
-    assert r.success and "refined in positions" in r.message
+    assert r.success and "refined in positions" in r.message and r.report()["solver"] == "kkt+nodal"
     # Between the inputs: closer to the middle bend than the outer ones are.
     assert r.input_energies[1] < min(r.input_energies[0], r.input_energies[2])
 
