@@ -13,11 +13,16 @@ NRICShape            learnable NRIC of one mesh or a batch; admissible by constr
                      stays as in V); ``forward()`` gives positions, ``integrability()`` the residuals
 DiscreteGeodesic     learnable inner shapes of a path (or a batch of paths); ``solve()`` runs KKT-Newton in place
 GeodesicPath         :func:`geodesic_path` as a module (``nn.Sequential``-friendly: input ``(..., 2, n_vertices, 3)``)
+ElasticMean          :func:`elastic_mean` as a module
 
 Functions
 ---------
 geodesic_path        NRIC ``(..., K + 1, 2E)`` of the time-discrete geodesic between A and B, differentiable in A,
                      B and the energy parameters by implicit differentiation of the KKT conditions
+extrapolate          the discrete exponential map (geodesic shooting from two shapes), differentiable in both by
+                     the implicit function theorem on each step
+elastic_mean         NRIC of the elastic mean ``argmin sum_i w_i W[z_i, z]`` of inputs (positions or NRIC),
+                     differentiable in the inputs, the weights and the energy parameters (one KKT solve backward)
 admissible_lengths   the smooth map from unconstrained parameters to valid edge lengths (with ``length_box``,
                      ``length_parameters``)
 
@@ -27,6 +32,7 @@ from the end shapes (``ShellEnergyModule``: from its ``reference=`` shape or pai
 ``bending_ratio=`` gives it in scale-free form.
 
 Implementation modules: :mod:`.modules`, :mod:`.decoder`, :mod:`.geodesic`, :mod:`.admissible` and
+:mod:`.calculus` (extrapolation), :mod:`.mean` and
 :mod:`.implicit` (implicit differentiation of stationary points to any order, shared by the least-squares
 decoder and the geodesic).
 
@@ -36,11 +42,11 @@ factorisations: they compute on the CPU in float64 and copy the result back (dif
 """
 
 from .admissible import admissible_lengths, length_box, length_parameters
+from .calculus import extrapolate
 from .decoder import NRICDecoder
 from .geodesic import GeodesicPath, geodesic_path
 from .mean import ElasticMean, elastic_mean
 from .modules import DiscreteGeodesic, IntegrabilityModule, NRICMap, NRICShape, ShellEnergyModule
-from .calculus import extrapolate  # the discrete exponential map, differentiable in its two shapes
 
 __all__ = [
     "NRICMap",
@@ -52,6 +58,8 @@ __all__ = [
     "GeodesicPath",
     "geodesic_path",
     "extrapolate",
+    "ElasticMean",
+    "elastic_mean",
     "admissible_lengths",
     "length_box",
     "length_parameters",
