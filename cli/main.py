@@ -38,8 +38,8 @@ __all__ = [
 ]
 
 PROG = "nric"
-COMMAND_MODULES = ("commands_core", "commands_interpolate", "commands_extrapolate", "commands_mean", "commands_transfer",
-                   "view", "plot")
+COMMAND_MODULES = ("commands_core", "commands_interpolate", "commands_extrapolate", "commands_mean",
+                   "commands_transfer", "view", "plot")
 THREADS_ENV = "NRIC_NUM_THREADS"
 
 log = logging.getLogger("nric.cli")
