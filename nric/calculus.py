@@ -80,7 +80,8 @@ class ExtrapolationResult:
     n_steps : int
         Steps asked for (``len(z) - 1`` of them were taken on success).
     steps : list of dict
-        One record per computed shape ``k >= 2``: ``step`` (``k``), ``iterations`` (Newton), ``optimality``
+        One record per computed shape ``k >= 2``: ``step`` (``k``), ``iterations`` (Newton), ``factorizations``
+        (sparse LU; the polishing iterations past the tolerances reuse the last one), ``optimality``
         (``max |Euler-Lagrange residual|`` relative to the step's gradient scale), ``violation`` (``max |G(z_k)|``,
         all conditions), ``energy`` (``W[z_{k-1}, z_k]``), ``converged``, ``time`` (seconds).
     step_energies : (n_shapes - 1,) float64 array
@@ -124,7 +125,7 @@ class ExtrapolationResult:
             "step_energies": [float(w) for w in self.step_energies],
             "max_integrability_violation": float(self.max_integrability_violation),
             "iterations": int(self.iterations),
-            "steps": [{k: (int(v) if k in ("step", "iterations") else bool(v) if k == "converged" else float(v))
+            "steps": [{k: (int(v) if k in ("step", "iterations", "factorizations") else bool(v) if k == "converged" else float(v))
                        for k, v in s.items()} for s in self.steps],
             "wall_time_s": {k: float(v) for k, v in self.wall_time_s.items()},
             "success": bool(self.success),
@@ -240,7 +241,7 @@ class StepSolver:
         if not np.all(np.isfinite(g_prev)):
             return z_cur, None, {"iterations": 0, "optimality": np.inf, "violation": np.inf, "converged": False,
                                  "message": "the two given shapes have no finite energy (a triangle collapsed)",
-                                 "keep": None}
+                                 "keep": None, "n_factorizations": 0}
         _, A = self.constraint_jacobian(z_cur)
         drop = self.redundant_rows(A)
         keep = np.setdiff1d(np.arange(self.m), drop)
@@ -272,6 +273,7 @@ class StepSolver:
             o, v = measure(F1, G)
         merit = max(o / self.tol, v / self.tol_constraint)
         iterations, polish, last_ratio, message = 0, 0, 0.0, ""
+        lu, n_factorizations = None, 0
         while True:
             converged = o <= self.tol and v <= self.tol_constraint
             # Past the tolerances, go on while Newton still gains (quadratic convergence: a ratio well below 1/2):
@@ -281,10 +283,14 @@ class StepSolver:
             if iterations >= self.max_iter:
                 message = f"no convergence in {self.max_iter} Newton iterations"
                 break
-            M = self.newton_matrix(zc, z, A_keep_t, keep)
             rhs = -np.concatenate([F1, G[keep]])
             try:
-                delta = splu(M).solve(rhs)
+                # Past the tolerances the iterate moves by rounding-level amounts: the last factorisation serves
+                # the polishing steps (a chord step there gains as much as a Newton step, at a solve's cost).
+                if lu is None or not converged:
+                    lu = splu(self.newton_matrix(zc, z, A_keep_t, keep))
+                    n_factorizations += 1
+                delta = lu.solve(rhs)
             except RuntimeError as exc:  # SuperLU: "Factor is exactly singular"
                 message = f"the Newton matrix of the step is singular ({exc})"
                 break
@@ -318,7 +324,7 @@ class StepSolver:
             message = (f"{message}: max |EL residual| {o:.2e} (relative, tol {self.tol:g}), max |G| {v:.2e} "
                        f"(tol {self.tol_constraint:g})")
         return z, lam, {"iterations": iterations, "optimality": o, "violation": v, "converged": bool(converged),
-                        "message": message, "keep": keep}
+                        "message": message, "keep": keep, "n_factorizations": n_factorizations}
 
     def newton_matrix(self, z_cur, z_next, A_keep_t, keep) -> sp.csc_matrix:
         """The step's Newton matrix at ``z_next``: ``[[d2W[z_cur, z_next] / dz_cur dz_next, -J(z_cur)[keep]^T],
@@ -509,7 +515,8 @@ def extrapolate(space, A, A1=None, n_steps=None, *, variation=None, bending_weig
         iterations += info["iterations"]
         with torch.no_grad():
             w = float(energy.value(torch.from_numpy(Z[-1]), torch.from_numpy(z_next), check=False))
-        record = {"step": k, "iterations": info["iterations"], "optimality": info["optimality"],
+        record = {"step": k, "iterations": info["iterations"], "factorizations": info["n_factorizations"],
+                  "optimality": info["optimality"],
                   "violation": info["violation"], "energy": w, "converged": info["converged"],
                   "time": time.perf_counter() - ts}
         records.append(record)

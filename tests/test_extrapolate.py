@@ -174,7 +174,7 @@ def test_report_is_plain_json(plate):
     rep = json.loads(json.dumps(res.report(), allow_nan=False))
     assert rep["method"] == "extrapolate" and rep["n_steps"] == 2 and rep["n_steps_taken"] == 2
     assert rep["success"] is True and rep["settings"]["bending_weight"] == BENDING
-    assert set(rep["steps"][0]) == {"step", "iterations", "optimality", "violation", "energy", "converged", "time"}
+    assert set(rep["steps"][0]) == {"step", "iterations", "factorizations", "optimality", "violation", "energy", "converged", "time"}
 
 
 # ---------------------------------------------------------------------------------------------- errors
