@@ -553,7 +553,7 @@ def extrapolate(space, A, A1=None, n_steps=None, *, variation=None, bending_weig
         settings=settings)
 
 
-def log(space, A, B, n_steps, *, return_path=False, tol=1e-13, skip=False, **options):
+def log(space, A, B, n_steps, *, return_path=False, tol=1e-10, skip=False, **options):
     """The initial variation of the ``n_steps``-step geodesic from A to B: ``v = K (z_1 - z_0)``.
 
     The discrete logarithm: ``z_0 = Z(A)``, ``z_1`` the first inner shape of :meth:`ShapeSpace.interpolate`'s
@@ -570,8 +570,10 @@ def log(space, A, B, n_steps, *, return_path=False, tol=1e-13, skip=False, **opt
     return_path : bool
         Also return the :class:`~nric.geodesic.InterpolationResult` of the geodesic.
     tol : float
-        Optimality tolerance of the geodesic (default ``1e-13``: to the precision floor, since shooting with ``v``
-        amplifies what the geodesic leaves).
+        Optimality tolerance of the geodesic (default ``1e-10``). Shooting with ``v`` amplifies what the geodesic
+        leaves, so it must reach the precision floor: Newton's last (quadratic) iteration past ``1e-10`` gets there
+        (measured on the closed bar, K = 8: B shot back to 1.7e-15 x diagonal, as with ``1e-13``, which costs 14
+        iterations instead of 6 in stalls at the floor; ``1e-8`` stops one iteration early: 1.1e-13).
     skip : bool
         Default False: the whole geodesic (a held region would not be the geodesic the exponential map follows).
     **options

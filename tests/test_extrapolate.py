@@ -1,10 +1,10 @@
 """Extrapolation (the discrete exponential map) and the logarithm: nric.calculus, ShapeSpace.extrapolate / .log,
 ``nric extrapolate`` and the differentiable nric.nn.extrapolate.
 
-The identities are checked on geodesics converged to the precision floor (``tol=1e-13``): the exponential map
-amplifies what the geodesic leaves, so a loosely converged geodesic would not be shot back. The bound is
-``1e-8 x`` the bounding-box diagonal (vertices after rigid alignment); measured: 5e-15 (plate, K = 4), 4e-15
-(closed bar, K = 3), 5e-14 (square4, K = 4).
+The identities are checked on geodesics converged to the precision floor (``log``'s ``tol=1e-10``, past which
+Newton's last, quadratic, iteration lands on the floor): the exponential map amplifies what the geodesic leaves, so
+a loosely converged geodesic would not be shot back. The bound is ``1e-8 x`` the bounding-box diagonal (vertices
+after rigid alignment); measured: 4e-15 (plate, K = 4), 3e-15 (closed bar, K = 3), 5e-14 (square4, K = 4).
 """
 
 from __future__ import annotations
