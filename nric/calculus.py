@@ -50,10 +50,15 @@ import torch
 from scipy.sparse.linalg import splu
 
 from .coords import to_nric
-from .errors import ConvergenceWarning, MeshValidationError, NRICError, NRICInternalError
+from .errors import (
+    ConvergenceWarning,
+    MeshValidationError,
+    NRICError,
+    NRICInternalError,
+)
 from .topology import check_same_connectivity
 
-__all__ = ["extrapolate", "log", "ExtrapolationResult", "StepSolver", "DEFAULT_TOL", "DEFAULT_TOL_CONSTRAINT"]
+__all__ = ["DEFAULT_TOL", "DEFAULT_TOL_CONSTRAINT", "ExtrapolationResult", "StepSolver", "extrapolate", "log"]
 
 #: Relative tolerance of the Euler-Lagrange residual of a step (relative to the gradient scale of the step).
 DEFAULT_TOL = 1e-10
@@ -121,7 +126,7 @@ class ExtrapolationResult:
             "n_steps_taken": int(len(self.z) - 1),
             "n_vertices": int(self.vertices.shape[1]),
             "n_edges": int(self.z.shape[1] // 2),
-            "n_faces": int(len(self.faces)),
+            "n_faces": len(self.faces),
             "step_energies": [float(w) for w in self.step_energies],
             "max_integrability_violation": float(self.max_integrability_violation),
             "iterations": int(self.iterations),

@@ -10,20 +10,17 @@ after rigid alignment); measured: 4e-15 (plate, K = 4), 3e-15 (closed bar, K = 3
 from __future__ import annotations
 
 import json
-import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import REPO, SHARED_DATA, bbox_diagonal, rigid_align
 
 import nric
 from nric import shapes
-from nric.calculus import ExtrapolationResult, StepSolver, extrapolate, log
+from nric.calculus import ExtrapolationResult, StepSolver, extrapolate
 from nric.errors import ConvergenceWarning, NRICError
 from nric.io import load_meshes
-
-from conftest import REPO, SHARED_DATA, bbox_diagonal, rigid_align
 
 BOUND = 1e-8  # x bounding-box diagonal: the acceptance bound of issue 18
 BENDING = 1e-3
@@ -135,7 +132,7 @@ def test_redundant_conditions_are_six_per_closed_component_and_the_rest_independ
     assert s_all[-12] / s_all[0] < 1e-12  # the full Jacobian is rank deficient by 12 ...
     assert s_keep[-1] / s_keep[0] > 1e-6  # ... the kept rows are independent
     # a surface with boundary has none
-    Vg, Fg = shapes.grid(4, 4)
+    _, Fg = shapes.grid(4, 4)
     assert StepSolver(nric.ShapeSpace(Fg), space.energy(BENDING)).n_redundant == 0
 
 

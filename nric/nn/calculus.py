@@ -160,7 +160,7 @@ def extrapolate(A, A1, F, n_steps: int, *, bending_weight=None, bending_ratio=No
         raise ValueError("bending_weight: NRIC input needs the bending weight (the default is resolved from "
                          "positions)")
     dtype, device = A.dtype, A.device
-    to64 = lambda t: t.to(device="cpu", dtype=torch.float64)  # noqa: E731
+    to64 = lambda t: t.to(device="cpu", dtype=torch.float64)
     batch = A.shape[:-2] if positions else A.shape[:-1]
     tail = 2 if positions else 1
     A_flat = to64(A).reshape(-1, *A.shape[len(A.shape) - tail:])
