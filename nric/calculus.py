@@ -535,7 +535,8 @@ def extrapolate(space, A, A1=None, n_steps=None, *, variation=None, bending_weig
         lam_k = lam_next
     t_steps = time.perf_counter()
     if success:
-        message = f"{n_steps} steps, every step converged ({iterations} Newton iterations)"
+        message = (f"{n_steps - 1} Euler-Lagrange step{'s' if n_steps != 2 else ''} converged ({iterations} Newton "
+                   f"iterations)" if n_steps > 1 else "one step: the two given shapes, nothing to solve")
 
     Z = np.stack(Z)
     frames = [A, V1]

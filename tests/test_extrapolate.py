@@ -114,6 +114,13 @@ def test_zero_velocity_and_a_rigid_motion_stay_at_the_shape(plate):
         assert all(_vertex_error(V, A, plate["diag"]) <= BOUND for V in res.vertices)
 
 
+def test_one_step_is_the_two_given_shapes(plate):
+    res = plate["space"].extrapolate(plate["A"], plate["B"], 1)
+    assert res.success and res.iterations == 0 and res.steps == []
+    assert np.array_equal(res.vertices, np.stack([plate["A"], plate["B"]]))
+    assert res.step_energies.shape == (1,)
+
+
 # ---------------------------------------------------------------------------------------------- step internals
 def test_redundant_conditions_are_six_per_closed_component_and_the_rest_independent():
     V_oct, F_oct = shapes.octahedron()
