@@ -351,6 +351,19 @@ def test_nn_extrapolate_raises_where_a_step_does_not_converge():
         nn_extrapolate(torch.tensor(V), V1, F, 3)
 
 
+def test_nn_extrapolate_gradcheck_of_one_step():
+    """torch.autograd.gradcheck (float64) of one step on the 9-vertex disc, in both shapes (a projection of the
+    result, so one backward; the full Jacobians of longer shots are the slow test below)."""
+    from nric.nn import extrapolate as nn_extrapolate
+
+    V, V1, F = _tiny_disc()
+    space = nric.ShapeSpace(F, bending_weight=BENDING)
+    weights = torch.from_numpy(np.random.default_rng(7).standard_normal(2 * space.topo.n_edges))
+    inputs = (torch.tensor(V, requires_grad=True), torch.tensor(V1, requires_grad=True))
+    assert torch.autograd.gradcheck(lambda a, a1: (nn_extrapolate(a, a1, space, 2)[-1] * weights).sum(), inputs,
+                                    eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mesh", [_tiny_disc, _tiny_closed])
 def test_nn_extrapolate_gradcheck(mesh):
