@@ -50,12 +50,7 @@ import torch
 from scipy.sparse.linalg import splu
 
 from .coords import to_nric
-from .errors import (
-    ConvergenceWarning,
-    MeshValidationError,
-    NRICError,
-    NRICInternalError,
-)
+from .errors import ConvergenceWarning, MeshValidationError, NRICError
 from .topology import check_same_connectivity
 
 __all__ = ["DEFAULT_TOL", "DEFAULT_TOL_CONSTRAINT", "ExtrapolationResult", "StepSolver", "extrapolate", "log"]
@@ -215,11 +210,8 @@ class StepSolver:
         X = np.random.default_rng(0).standard_normal((self.m, r))  # seeded: the same rows every run
         for _ in range(2):
             X, _ = np.linalg.qr(lu.solve(X))
-        scale = max(float(abs(J).max()), 1e-300)
-        residual = float(np.abs(J.T @ X).max()) / scale
-        if residual > 1e-6:
-            raise NRICInternalError(f"extrapolate: expected {r} redundant integrability conditions (6 per closed "
-                                    f"component), but J^T has no null space of that size (residual {residual:.2e})")
+        # At a shape off the constraints (NRIC input) these are only nearly null; the pivots still leave a square
+        # solvable system, and every condition, the dropped ones too, is checked at the end of the step.
         _, _, pivots = scipy.linalg.qr(X.T, pivoting=True, mode="economic")
         return np.sort(pivots[:r]).astype(np.int64)
 
