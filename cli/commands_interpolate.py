@@ -81,6 +81,16 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--isometric", action="store_true",
                    help="the isometric geodesic of the reference code: lengths held at A's (A and B must have equal "
                         "lengths), only the dihedral angles are solved for")
+    p.add_argument("--frames", type=int, default=None, metavar="N",
+                   help="write N frames resampled from the K-step path instead of its K + 1 shapes (N >= 2; a frame "
+                        "at a shape's time is that shape exactly, so N = K + 1 writes the path itself)")
+    p.add_argument("--resample", choices=("exact", "spline"), default=None,
+                   help="how --frames makes the frames between the path's shapes: exact (geodesic subdivision of each "
+                        "segment, the default; cheapest with N - 1 a multiple of K) or spline (cubic spline in NRIC "
+                        "through the shapes, reconstructed by least squares)")
+    p.add_argument("--resample-error", action="store_true",
+                   help="with --frames: also compute the other mode and report the spline's error against the exact "
+                        "frames (max vertex deviation / diagonal, path energy excess)")
     p.add_argument("--format", choices=("ply", "obj"), default="ply", help="frame file format (ply)")
     p.add_argument("--report", type=Path, default=None, help="report file (default DIR/report.json)")
     p.add_argument("--force", action="store_true",
@@ -213,6 +223,10 @@ def handle_interpolate(args) -> int:
         raise UserError(f"--steps must be between 1 and 10000, got {args.steps}")
     if args.degenerate_tol is not None and not (math.isfinite(args.degenerate_tol) and args.degenerate_tol >= 0):
         raise UserError(f"--degenerate-tol must be a finite number >= 0, got {args.degenerate_tol}")
+    if args.frames is None and (args.resample is not None or args.resample_error):
+        raise UserError(f"{'--resample' if args.resample is not None else '--resample-error'} applies with --frames N")
+    if args.frames is not None and not 2 <= args.frames <= 100000:
+        raise UserError(f"--frames must be between 2 and 100000, got {args.frames}")
     from nric.errors import NRICError
     from nric.space import check_interpolate_options
 
@@ -259,14 +273,27 @@ def handle_interpolate(args) -> int:
 
     report = result.report()
     report["inputs"] = [str(args.mesh_a), str(args.mesh_b)]
-    digits = max(3, len(str(args.steps)))
+    frames, resampled = result.vertices, None
+    if args.frames is not None:
+        from nric.space import ShapeSpace
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            resampled = ShapeSpace(F_a, mu=args.mu, lam=args.lam).resample(
+                result, args.frames, mode=args.resample or "exact", error=args.resample_error)
+        for w in caught:
+            if not issubclass(w.category, ConvergenceWarning):
+                log.warning("%s", w.message)
+        frames = resampled.vertices
+        report["resample"] = resampled.report()
+    digits = max(3, len(str(len(frames) - 1)))
     out = args.out
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        for k, V in enumerate(result.vertices):
+        for k, V in enumerate(frames):
             save_mesh(tmp / f"frame_{k:0{digits}d}.{args.format}", V, result.faces, inputs=inputs)
-        report["frames"] = [f"frame_{k:0{digits}d}.{args.format}" for k in range(len(result.vertices))]
+        report["frames"] = [f"frame_{k:0{digits}d}.{args.format}" for k in range(len(frames))]
         if args.report is None:
             (tmp / "report.json").write_text(json.dumps(report, indent=2) + "\n")
         replace_folder(tmp, out)
@@ -279,9 +306,16 @@ def handle_interpolate(args) -> int:
             fh.write(json.dumps(report, indent=2) + "\n")
 
     log.info("wrote %d frames to %s: path energy %.10g, max |G| %.1e, %d iterations, %d factorisations, "
-             "%.2f s", len(result.vertices), out, result.path_energy, result.max_integrability_violation,
+             "%.2f s", len(frames), out, result.path_energy, result.max_integrability_violation,
              result.iterations, result.n_factorizations, result.wall_time_s["total"])
+    if resampled is not None and resampled.error is not None:
+        log.info("resampled %d frames (%s): the spline's max vertex deviation from the exact frames %.2e of the "
+                 "diagonal, path energy excess %.2e relative", len(frames), resampled.mode,
+                 resampled.error["max_vertex_deviation"], resampled.error["relative_energy_excess"])
     if not result.success:
         log.warning("the solver did not converge: %s", result.message)
+        return 1
+    if resampled is not None and not resampled.success:
+        log.warning("resampling did not succeed: %s", resampled.message)
         return 1
     return 0

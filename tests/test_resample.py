@@ -104,3 +104,32 @@ def test_errors_name_the_argument(sheet):
         space.resample(path, 5, mode="cubic")
     with pytest.raises(NRICError, match="^path"):
         space.resample(path.vertices[:, :3], 5)
+
+
+def test_cli_interpolate_frames(tmp_path, capsys, sheet):
+    from test_cli import assert_one_line_error, run
+
+    from nric.io import load_mesh, save_mesh
+
+    a, c = tmp_path / "A.ply", tmp_path / "C.ply"
+    save_mesh(a, sheet["A"], sheet["F"])
+    save_mesh(c, sheet["C"], sheet["F"])
+    out = tmp_path / "out"
+    code, _, err = run(capsys, "interpolate", a, c, "--steps", 2, "--out", out, "--frames", 5, "--resample",
+                       "spline", "--resample-error", "--no-progress")
+    assert code == 0, err
+    report = json.loads((out / "report.json").read_text())
+    assert report["frames"] == [f"frame_{k:03d}.ply" for k in range(5)]
+    assert sorted(p.name for p in out.glob("frame_*")) == report["frames"]
+    r = report["resample"]
+    assert r["mode"] == "spline" and r["n_frames"] == 5 and r["nodes"] == [0, -1, 1, -1, 2]
+    assert 0 < r["error"]["max_vertex_deviation"] < 1e-3
+    assert "max vertex deviation" in err
+    # The frames at the nodes are the path's shapes: frame 2 is the 2-step geodesic's middle shape.
+    path = sheet["space"].interpolate(sheet["A"], sheet["C"], 2)
+    V, _ = load_mesh(out / "frame_002.ply")
+    assert np.array_equal(V, path.vertices[1])
+    code, _, err = run(capsys, "interpolate", a, c, "--steps", 2, "--out", out, "--force", "--frames", 1)
+    assert_one_line_error(code, err, "--frames")
+    code, _, err = run(capsys, "interpolate", a, c, "--steps", 2, "--out", out, "--force", "--resample", "spline")
+    assert_one_line_error(code, err, "--resample", "--frames")
