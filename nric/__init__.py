@@ -15,6 +15,10 @@ Interpolation
 Shape spaces
     :class:`ShapeSpace` (one per connectivity: topology, energies, constraints and solver set-up reused across
     calls; ``ShapeSpace(F).interpolate(A, B, n_steps)``)
+Extrapolation and means
+    ``ShapeSpace.extrapolate`` / ``ShapeSpace.log`` (the discrete exponential map and its inverse, an
+    :class:`ExtrapolationResult`; :mod:`nric.calculus`), ``ShapeSpace.mean`` / :func:`elastic_mean` (the elastic
+    mean, a :class:`MeanResult`; :mod:`nric.mean`)
 Transport and resampling
     ``ShapeSpace.transport`` (pole ladder, a :class:`TransportResult`), ``ShapeSpace.transfer`` (the analogy
     ``A : B = C : D``, a :class:`TransferResult`), ``ShapeSpace.resample`` (many frames from a solved path, a
