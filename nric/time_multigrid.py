@@ -1,0 +1,464 @@
+"""PCG with a multigrid V-cycle in time for the KKT matrices of path problems (issue 17, item 2).
+
+A path problem's KKT-Newton step factorises ``M = H_L + shift I + rho J^T J`` (:mod:`nric.optim.sqp`). Its
+unknowns are ``K - 1`` blocks of one shape each (:class:`nric.path.NRICPathProblem`, shape-major), ``H_L`` is
+block tridiagonal in time and ``J`` block diagonal. The whole-path Cholesky factor grows like ``(K - 1)^1.8``
+(finger: 0.5 GB at K = 8, 2 GB at K = 16, about 7 GB at K = 32). :class:`TimeMultigridSolver` replaces it by
+per-shape factors: ``solve(b)`` runs preconditioned CG on ``M``, with a symmetric V(1,1) cycle in time
+
+* levels ``K -> ceil(K/2) -> ... -> 2`` on nested time grids (the coarse nodes are fine nodes
+  ``round(j K / Kc)``, so every level stays block tridiagonal with blocks of the per-shape pattern);
+* smoother: a forward block Gauss-Seidel sweep before the coarse correction, a backward one after (exact
+  solves with the diagonal blocks, which carry ``rho J_k^T J_k`` exactly);
+* the "KKT coarse" operator ``A_c = P^T H_L P + rho sum_j J_c,j^T J_c,j / N_j``: the multipliers are
+  interpolated in time like the unknowns, so a coarse shape carries the hat-weighted average of its fine
+  shapes' constraint rows with the lumped multiplier mass ``N_j``. The Galerkin ``P^T M P`` does not work
+  here: ``rho J^T J`` asks a coarse correction to be tangent to the constraints of every fine shape in its
+  support, and the iteration counts grow with K (finger, to 1e-8: 10 / 18 / 33 / 58 at K = 4 / 8 / 16 / 32,
+  against 8 / 8 / 8 / 9 with this operator; /tmp/research17/REPORT.md).
+
+The V-cycle is symmetric positive definite for any SPD coarse operators (and the symmetric GS smoother of an
+SPD ``M``), so it is a valid CG preconditioner although ``A_c`` is not a Galerkin product. Memory: about
+``2 K`` per-shape factors instead of the whole-path factor.
+
+Indefiniteness (the inertia test of the direct solver): a fine diagonal block that fails to factorise proves
+``M`` not positive definite (it is a principal submatrix) and raises :class:`nric.linalg.NotPositiveDefiniteError`
+from :meth:`TimeMultigridSolver.factorize`, as a failed whole-path Cholesky does; ``M`` can be indefinite with
+every block SPD, and CG's curvature test ``p^T M p <= 0`` then raises the same error from
+:meth:`TimeMultigridFactor.solve` (:func:`nric.optim.kkt_newton` treats it like a failed factorisation). A
+coarse block that fails proves nothing about ``M``: the cycle then stops one level above it (a weaker but still
+SPD preconditioner).
+
+All blocks of all levels share one fill-reducing ordering (METIS on the per-shape pattern, computed once per
+solver); each block position keeps its own :class:`nric.linalg.SPDSolver`, whose symbolic analysis is done at
+its first factorisation and reused by every later Newton step (cvxopt's CHOLMOD refactorises numerically into
+one factor object per solver, so one analysis cannot be shared by factors that must coexist).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import NRICError
+from .linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_order
+
+__all__ = ["TimeMultigridSolver", "TimeMultigridFactor", "time_interpolation", "pcg"]
+
+_FULL_ORDERING_SIZE = 20000  # as nric.optim.sqp: METIS on every unknown from this block size on, else on groups
+
+
+def time_interpolation(K: int, Kc: int) -> np.ndarray:
+    """``(K - 1, Kc - 1)`` linear interpolation in time from the inner nodes of a coarse grid of ``Kc``
+    segments to the inner nodes of the fine grid of ``K``.
+
+    The coarse nodes are the fine nodes ``round(j K / Kc)`` (nested grids; uniform hats when ``Kc`` divides
+    ``K``), so each fine node lies between two consecutive coarse nodes and ``P^T A P`` of a block tridiagonal
+    ``A`` is block tridiagonal again (the recursion of the V-cycle needs that)."""
+    c = np.round(np.arange(Kc + 1) * K / Kc).astype(np.int64)
+    if not np.all(np.diff(c) > 0):
+        raise ValueError(f"time_interpolation: coarse grid of {Kc} segments is not nested in {K}")
+    W = np.zeros((K - 1, Kc - 1))
+    for j in range(Kc):  # loop over coarse segments (time), not over unknowns
+        a, b = c[j], c[j + 1]
+        k = np.arange(max(a, 1), min(b, K - 1) + 1)
+        t = (k - a) / (b - a)
+        if 1 <= j <= Kc - 1:
+            W[k - 1, j - 1] = np.maximum(W[k - 1, j - 1], 1 - t)
+        if j + 1 <= Kc - 1:
+            W[k - 1, j] = np.maximum(W[k - 1, j], t)
+    return W
+
+
+class _Pattern:
+    """The per-shape pattern that every block of every level is stored on: a symmetric CSR structure
+    (``indptr``, ``indices``, sorted keys ``row * n + col``) with the permutation of its entries that
+    transposes a block stored on it."""
+
+    def __init__(self, keys: np.ndarray, n: int):
+        self.n = n
+        self.keys = keys
+        rows, cols = np.divmod(keys, n)
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))]).astype(np.int64)
+        self.indices = cols.astype(np.int64)
+        self.nnz = len(keys)
+        slot = np.searchsorted(keys, cols * n + rows)
+        if not np.array_equal(keys[np.minimum(slot, self.nnz - 1)], cols * n + rows):
+            raise ValueError("_Pattern: the block pattern must be symmetric")
+        self.transpose = slot  # data[transpose] holds the transposed block
+
+    def slots(self, keys: np.ndarray):
+        """Positions of ``keys`` in the pattern, or None if one lies outside it."""
+        slot = np.searchsorted(self.keys, keys)
+        if np.any(slot >= self.nnz) or not np.array_equal(self.keys[np.minimum(slot, self.nnz - 1)], keys):
+            return None
+        return slot
+
+    def csr(self, data: np.ndarray) -> sp.csr_matrix:
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+
+
+def _local_keys(A: sp.spmatrix, nf: int, mf: int | None = None):
+    """Entries of a block matrix (blocks ``mf x nf``, ``mf = nf`` by default): row block, column block, key of
+    the position inside its block (``row * nf + col``) and value."""
+    A = sp.coo_matrix(A)
+    mf = nf if mf is None else mf
+    r, c = A.row.astype(np.int64), A.col.astype(np.int64)
+    br, lr = np.divmod(r, mf)
+    bc, lc = np.divmod(c, nf)
+    return br, bc, lr * nf + lc, A.data
+
+
+class _Level:
+    """One level of the hierarchy: ``nb`` diagonal blocks (factorised) and ``nb - 1`` upper off-diagonal
+    blocks of a block tridiagonal SPD matrix, with block Gauss-Seidel sweeps."""
+
+    def __init__(self, pattern, Ad, Ao, factors, matrix=None):
+        self.nb = len(Ad)
+        self.factors = factors
+        self.upper = [pattern.csr(Ao[k]) for k in range(self.nb - 1)]  # A_{k,k+1}
+        self.lower = [pattern.csr(Ao[k][pattern.transpose]) for k in range(self.nb - 1)]  # A_{k+1,k}
+        self.diag = [pattern.csr(Ad[k]) for k in range(self.nb)] if matrix is None else None
+        self.matrix = matrix  # the fine level multiplies with M itself
+
+    def matvec(self, X):
+        if self.matrix is not None:
+            return (self.matrix @ X.reshape(-1)).reshape(X.shape)
+        Y = np.empty_like(X)
+        for k in range(self.nb):
+            y = self.diag[k] @ X[k]
+            if k > 0:
+                y += self.lower[k - 1] @ X[k - 1]
+            if k < self.nb - 1:
+                y += self.upper[k] @ X[k + 1]
+            Y[k] = y
+        return Y
+
+    def sweep(self, R, X, order, zero_start=False):
+        """Block Gauss-Seidel for ``A X = R`` in place over ``X``, blocks in ``order``; ``zero_start``: ``X``
+        is zero where not yet visited (the first forward sweep skips the products with those blocks)."""
+        for k in order:
+            s = R[k].copy()
+            if k > 0:
+                s -= self.lower[k - 1] @ X[k - 1]
+            if k < self.nb - 1 and not zero_start:
+                s -= self.upper[k] @ X[k + 1]
+            X[k] = self.factors[k].solve(s)
+        return X
+
+
+class TimeMultigridFactor:
+    """``M^-1`` by PCG with the V-cycle in time (made by :meth:`TimeMultigridSolver.factorize`).
+
+    ``tol``: relative residual ``|b - M x| / |b|`` at which :meth:`solve` stops (the caller sets it to what
+    its outer iteration needs; :func:`nric.optim.sqp._solve_kkt` sets ``max(rtol / 10, 1e-12)``)."""
+
+    def __init__(self, owner, levels, Ws, nf, M, tol, max_iter):
+        self._owner, self.levels, self.Ws, self.nf, self.M = owner, levels, Ws, nf, M
+        self.tol, self.max_iter = tol, max_iter
+        self.n_solves = 0
+        self.n_iterations = 0  # PCG iterations over all solves with this factor
+        self.n_unconverged = 0  # solves that reached max_iter (returned with the last iterate)
+
+    # --------------------------------------------------------------------- preconditioner
+    def _cycle(self, level, R):
+        lev = self.levels[level]
+        if lev.nb == 1:
+            return lev.factors[0].solve(R[0])[None, :]
+        X = lev.sweep(R, np.zeros_like(R), range(lev.nb), zero_start=True)
+        if level + 1 < len(self.levels):
+            W = self.Ws[level]
+            residual = R - lev.matvec(X)
+            X += W @ self._cycle(level + 1, W.T @ residual)
+        return lev.sweep(R, X, range(lev.nb - 1, -1, -1))
+
+    def precondition(self, r: np.ndarray) -> np.ndarray:
+        """One V(1,1) cycle from zero: ``B r`` with ``B`` symmetric positive definite."""
+        r = np.asarray(r, np.float64)
+        return self._cycle(0, r.reshape(self.levels[0].nb, self.nf)).reshape(-1)
+
+    # --------------------------------------------------------------------- solve
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``x`` with ``|b - M x| <= tol |b|``; :class:`NotPositiveDefiniteError` if CG meets ``p^T M p <= 0``."""
+        b = np.asarray(b, np.float64)
+        self.n_solves += 1
+        x, iterations = pcg(self.M, b, self.precondition, self.tol, self.max_iter)
+        self.n_iterations += abs(iterations)
+        self._owner.n_krylov_iterations += abs(iterations)
+        if iterations < 0:
+            self.n_unconverged += 1
+            self._owner.n_unconverged += 1
+        return x
+
+
+def pcg(M, b, precondition, tol, max_iter):
+    """Preconditioned CG from zero for SPD ``M``; ``(x, iterations)``, iterations negative if ``max_iter``
+    was reached before ``|r| <= tol |b|`` (the recursively updated residual).
+
+    Raises :class:`NotPositiveDefiniteError` when a search direction has ``p^T M p <= 0``: that proves ``M``
+    is not positive definite (the inertia test the direct solver's Cholesky gives for free)."""
+    x = np.zeros_like(b)
+    b_norm = float(np.linalg.norm(b))
+    if b_norm == 0.0:
+        return x, 0
+    r = b.copy()
+    z = precondition(r)
+    rz = float(r @ z)
+    p = z
+    target = tol * b_norm
+    for it in range(1, max_iter + 1):
+        q = M @ p
+        curvature = float(p @ q)
+        if not curvature > 0:  # also NaN
+            raise NotPositiveDefiniteError(f"PCG: p^T M p = {curvature:.3e} <= 0 at iteration {it}: "
+                                           "M is not positive definite")
+        alpha = rz / curvature
+        x += alpha * p
+        r -= alpha * q
+        if float(np.linalg.norm(r)) <= target:
+            return x, it
+        z = precondition(r)
+        rz_new = float(r @ z)
+        if not rz_new > 0:
+            # B is SPD by construction (factorised SPD blocks); r^T B r <= 0 is rounding at a residual that no
+            # further iteration can reduce: stop here.
+            return x, it
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x, -max_iter
+
+
+class TimeMultigridSolver:
+    """Factorisations of path KKT matrices by per-shape blocks and a V-cycle in time (see the module docstring).
+
+    Used in place of an :class:`nric.linalg.SPDSolver` by :func:`nric.optim.kkt_newton` (``spd=...``): it
+    has ``backend``, ``n_factorizations``, ``factorize(M, J, rho)`` (the constraint Jacobian and penalty build
+    the coarse operators) and :meth:`analyse_problem` (what :func:`nric.optim.sqp.analyse_kkt` calls: the block
+    layout and the per-shape ordering, instead of the whole path's).
+
+    Parameters
+    ----------
+    backend : SPD backend of the blocks (see :class:`nric.linalg.SPDSolver`).
+    n_blocks, block_size, constraint_block : int, optional
+        ``K - 1`` shapes of ``block_size`` unknowns and ``constraint_block`` constraints each; taken from the
+        problem by :meth:`analyse_problem` when not given.
+    tol : float
+        Default relative residual of a solve (callers tighten or loosen it per factor, see
+        :class:`TimeMultigridFactor`).
+    max_iter : int
+        PCG iterations per solve at most.
+    """
+
+    wants_constraints = True  # factorize(M, J, rho): kkt_newton passes the constraint data along
+
+    def __init__(self, backend: str = "auto", n_blocks=None, block_size=None, constraint_block=None,
+                 tol: float = 1e-12, max_iter: int = 500):
+        self.backend = SPDSolver(backend).backend
+        self.layout = None if n_blocks is None else (int(n_blocks), int(block_size), int(constraint_block))
+        self.tol, self.max_iter = float(tol), int(max_iter)
+        self.ordering = None  # of one block (shared by every block of every level)
+        self.groups = None
+        self.n_factorizations = 0  # of whole KKT matrices (what kkt_newton's cap counts)
+        self.n_block_factorizations = 0
+        self.n_krylov_iterations = 0
+        self.n_unconverged = 0
+        self.levels_used = None  # time grids (segments) of the last factor's hierarchy
+        self._pattern = None
+        self._slots = {}  # (level, block) -> SPDSolver with the shared ordering and its own symbolic analysis
+
+    @classmethod
+    def for_problem(cls, problem, backend="auto", **options):
+        """A solver with the block layout of ``problem`` (an :class:`nric.path.NRICPathProblem`)."""
+        solver = cls(backend, **options)
+        solver._layout_from(problem)
+        return solver
+
+    def _layout_from(self, problem):
+        nb = len(problem.free_shapes)
+        nf = int(problem.n_free)
+        if nb < 1 or problem.n != nb * nf or problem.m % nb:
+            raise NRICError("TimeMultigridSolver: the problem is not made of shape blocks (n = n_blocks * n_free, "
+                            "m = n_blocks * constraints per shape)")
+        self.layout = (nb, nf, problem.m // nb)
+        groups = getattr(problem, "dof_groups", None)
+        if groups is not None and nf < _FULL_ORDERING_SIZE:
+            _, self.groups = np.unique(np.asarray(groups)[:nf], return_inverse=True)
+
+    def analyse_problem(self, problem, H, HC, J):
+        """Block layout from ``problem`` and the per-shape pattern and ordering from the structures of ``H``,
+        ``HC``, ``J`` (values do not matter). Returns ``self``."""
+        if self.layout is None:
+            self._layout_from(problem)
+        P = _ones(H) + sp.identity(H.shape[0], format="csr")
+        if HC is not None:
+            P = P + _ones(HC)
+        self._set_pattern(P, J)
+        return self
+
+    # ------------------------------------------------------------------ pattern and ordering
+    def _set_pattern(self, M, J, old=None):
+        """The union over all blocks of ``M``'s structure (both off-diagonal orientations), the identity, and the
+        products of ``J``'s block patterns (the coarse penalties ``J_c^T J_c`` average every fine block's rows);
+        with it the shared ordering, and fresh block solvers."""
+        nb, nf, mb = self.layout
+        br, bc, key, _ = _local_keys(M, nf)
+        near = np.abs(bc - br) <= 1
+        rows, cols = np.divmod(key[near], nf)
+        keys = [rows * nf + cols, cols * nf + rows, np.arange(nf, dtype=np.int64) * (nf + 1)]
+        if J is not None and J.shape[0]:
+            jr, jc, jkey, _ = _local_keys(J, nf, mb)
+            lr, lc = np.divmod(jkey, nf)
+            ones = sp.csr_matrix((np.ones(len(lr)), (lr, lc)), shape=(mb, nf))
+            ones.sum_duplicates()
+            ones.data[:] = 1.0
+            keys.append(_csr_keys((ones.T @ ones).tocsr()))
+        if old is not None:
+            keys.append(old.keys)
+        self._pattern = _Pattern(np.unique(np.concatenate(keys)), nf)
+        ones_pattern = self._pattern.csr(np.ones(self._pattern.nnz))
+        self.ordering = nested_dissection_order(ones_pattern, self.groups)
+        self._slots = {}
+
+    def _block_solver(self, level, k):
+        solver = self._slots.get((level, k))
+        if solver is None:
+            solver = SPDSolver(self.backend, ordering=self.ordering)
+            solver.expect_pattern(self._pattern.csr(np.ones(self._pattern.nnz)))
+            self._slots[(level, k)] = solver
+        return solver
+
+    def _blocks(self, M):
+        """``(Ad, Ao)``: the diagonal and upper off-diagonal blocks of ``M`` as data on the block pattern, or
+        None if ``M`` has entries outside it."""
+        nb, nf, _ = self.layout
+        br, bc, key, data = _local_keys(M, nf)
+        d = bc - br
+        far = np.abs(d) > 1
+        if np.any(data[far] != 0):
+            raise NRICError("TimeMultigridSolver: the matrix is not block tridiagonal in time")
+        slot = self._pattern.slots(key[~far])
+        if slot is None:
+            return None
+        br, d, data = br[~far], d[~far], data[~far]
+        Ad = np.zeros((nb, self._pattern.nnz))
+        Ao = np.zeros((max(nb - 1, 0), self._pattern.nnz))
+        on = d == 0
+        Ad[br[on], slot[on]] = data[on]
+        up = d == 1
+        Ao[br[up], slot[up]] = data[up]
+        return Ad, Ao
+
+    def _jacobian_blocks(self, J):
+        """``(Jd, pattern)``: the shape blocks of the block diagonal ``J`` as data on their union pattern."""
+        nb, nf, mb = self.layout
+        br, bc, key, data = _local_keys(J, nf, mb)
+        if np.any((br != bc) & (data != 0)):
+            raise NRICError("TimeMultigridSolver: the constraint Jacobian is not block diagonal in time")
+        keep = br == bc
+        ukeys, slot = np.unique(key[keep], return_inverse=True)
+        Jd = np.zeros((nb, len(ukeys)))
+        np.add.at(Jd, (br[keep], slot), data[keep])
+        rows, cols = np.divmod(ukeys, nf)
+        return Jd, (rows, cols)
+
+    def _gram(self, jdata, jpattern):
+        """``J_c^T J_c`` of one block given by its data on the Jacobian block pattern, as data on the block
+        pattern."""
+        _, nf, mb = self.layout
+        rows, cols = jpattern
+        Jc = sp.csr_matrix((jdata, (rows, cols)), shape=(mb, nf))
+        G = (Jc.T @ Jc).tocsr()
+        G.sort_indices()
+        slot = self._pattern.slots(_csr_keys(G))
+        if slot is None:
+            raise NRICError("TimeMultigridSolver: a coarse penalty falls outside the block pattern")
+        out = np.zeros(self._pattern.nnz)
+        out[slot] = G.data
+        return out
+
+    # ------------------------------------------------------------------ factorisation
+    def factorize(self, M, J=None, rho: float = 0.0) -> TimeMultigridFactor:
+        """Factor-like object for ``M = H_L + rho J^T J`` (block tridiagonal, ``J`` block diagonal).
+
+        Raises :class:`NotPositiveDefiniteError` if a diagonal block of ``M`` is not positive definite."""
+        if self.layout is None:
+            raise NRICError("TimeMultigridSolver: no block layout (use for_problem or analyse_problem)")
+        self.n_factorizations += 1
+        M = sp.csr_matrix(M)
+        if not np.all(np.isfinite(M.data)):
+            raise NotPositiveDefiniteError("matrix has non-finite entries")
+        nb, nf, mb = self.layout
+        if M.shape != (nb * nf, nb * nf):
+            raise NRICError(f"TimeMultigridSolver: matrix of shape {M.shape}, expected {(nb * nf, nb * nf)}")
+        has_J = J is not None and J.shape[0] > 0 and rho > 0
+        if self._pattern is None:
+            self._set_pattern(M, J if has_J else None)
+        blocks = self._blocks(M)
+        if blocks is None:  # a pattern wider than the analysed one: analyse again (not seen on path problems)
+            self._set_pattern(M, J if has_J else None, old=self._pattern)
+            blocks = self._blocks(M)
+        Ad, Ao = blocks
+        factors = [self._factor(0, k, Ad[k]) for k in range(nb)]  # raises: a principal submatrix of M
+        levels, Ws, Ks = [_Level(self._pattern, Ad, Ao, factors, matrix=M)], [], [nb + 1]
+        if nb > 1:
+            if has_J:
+                Jd, jpattern = self._jacobian_blocks(J)
+                gram = np.stack([self._gram(Jd[k], jpattern) for k in range(nb)])
+                Hd = Ad - rho * gram  # H_L's blocks (with the shift); the penalty is rebuilt per level
+            else:
+                Jd, jpattern, Hd = None, None, Ad
+            Ho, N = Ao, np.ones(nb)
+            Kl, level = nb + 1, 0
+            while Kl > 2:
+                Kc = (Kl + 1) // 2
+                W = time_interpolation(Kl, Kc)
+                Hd, Ho = _coarse_blocks(W, Hd, Ho, self._pattern.transpose)
+                if Jd is not None:
+                    w1 = W.sum(axis=1)
+                    # Each coarse shape keeps m constraints: the hat-weighted average of its fine shapes' rows,
+                    # weighted by the fine nodes' lumped multiplier mass.
+                    Jd = (W * w1[:, None]).T @ Jd
+                    N = W.T @ (N * w1)
+                    Acd = Hd + rho * np.stack([self._gram(Jd[j], jpattern) / N[j] for j in range(Kc - 1)])
+                else:
+                    Acd = Hd
+                try:
+                    coarse = [self._factor(level + 1, j, Acd[j]) for j in range(Kc - 1)]
+                except NotPositiveDefiniteError:
+                    # A_c is not a principal submatrix or Galerkin product of M: its failure proves nothing
+                    # about M. Stop the hierarchy above it (symmetric GS alone below: still SPD).
+                    break
+                levels.append(_Level(self._pattern, Acd, Ho, coarse))
+                Ws.append(W)
+                Ks.append(Kc)
+                Kl, level = Kc, level + 1
+        self.levels_used = Ks
+        return TimeMultigridFactor(self, levels, Ws, nf, M, self.tol, self.max_iter)
+
+    def _factor(self, level, k, data):
+        self.n_block_factorizations += 1
+        return self._block_solver(level, k).factorize(self._pattern.csr(data))
+
+
+def _coarse_blocks(W, Hd, Ho, transpose):
+    """Blocks of ``P^T H P`` (``P = W kron I``) from the blocks of block tridiagonal ``H``: each coarse block is
+    a combination of fine blocks (data on the shared pattern), never a whole-path sparse product.
+
+    ``H_c[i, j] = sum_{k, l} W[k, i] W[l, j] H[k, l]`` over ``|k - l| <= 1``; on nested grids ``H_c`` is block
+    tridiagonal (``time_interpolation``)."""
+    HoT = Ho[:, transpose]  # H[k+1, k] on the pattern
+    Wd, Wn = W[:-1], W[1:]  # rows k and k + 1
+    Hcd = (W * W).T @ Hd + (Wd * Wn).T @ (Ho + HoT)
+    Hco = ((W[:, :-1] * W[:, 1:]).T @ Hd + (Wd[:, :-1] * Wn[:, 1:]).T @ Ho
+           + (Wn[:, :-1] * Wd[:, 1:]).T @ HoT)
+    return Hcd, Hco
+
+
+def _ones(A) -> sp.csr_matrix:
+    A = sp.csr_matrix(A)
+    return sp.csr_matrix((np.ones(len(A.data)), A.indices, A.indptr), shape=A.shape)
+
+
+def _csr_keys(A: sp.csr_matrix) -> np.ndarray:
+    rows = np.repeat(np.arange(A.shape[0], dtype=np.int64), np.diff(A.indptr))
+    return rows * A.shape[1] + A.indices.astype(np.int64)
