@@ -41,6 +41,7 @@ class SolverStats:
     max_shift: float = 0.0
     history: list = field(default_factory=list)
     spd_backend: str | None = None  # the factorisation backend the solve used ("cvxopt", "superlu", ...)
+    n_krylov_iterations: int = 0  # PCG iterations of an iterative KKT solver (nric.time_multigrid), else 0
 
 
 @dataclass

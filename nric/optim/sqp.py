@@ -113,6 +113,8 @@ def kkt_newton(
     if spd is None:
         spd = SPDSolver(spd_backend)
     spd.n_factorizations = 0  # this solve's count (a reused solver has counted earlier ones)
+    if hasattr(spd, "n_krylov_iterations"):
+        spd.n_krylov_iterations = 0  # an iterative KKT solver (nric.time_multigrid): this solve's count
     stats.spd_backend = spd.backend
     m = problem.m
     t_start = time.perf_counter()
@@ -229,9 +231,17 @@ def kkt_newton(
                         capped = True
                     break
                 rtol = min(1e-3, max(viol, opt / scale) ** 2.0) if m else 0.0
-                dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam, stats=stats, rtol=rtol,
-                                         residual_floor=0.1 * tol_constraint,
-                                         anchor=projector.project(J, lam) if m else None)
+                try:
+                    dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam, stats=stats, rtol=rtol,
+                                             residual_floor=0.1 * tol_constraint,
+                                             anchor=projector.project(J, lam) if m else None)
+                except NotPositiveDefiniteError:
+                    # An iterative solver (nric.time_multigrid) met p^T M p <= 0: M is not positive definite
+                    # although its factorisation (of blocks) succeeded. That is a failed inertia test, as a
+                    # failed Cholesky is; the next attempt asks for a larger shift. (A direct factor never
+                    # raises here.)
+                    factor = None
+                    continue
                 # l1 merit: penalty above the multipliers' size makes dx a descent direction.
                 lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
                 nu = max(nu, 1.1 * lam_size + 1e-8)
@@ -342,6 +352,7 @@ def kkt_newton(
     viol = float(np.abs(c).max(initial=0.0))
     opt = float(np.abs(g - J.T @ lam).max(initial=0.0)) if m else float(np.abs(g).max(initial=0.0))
     stats.n_factorizations = spd.n_factorizations
+    stats.n_krylov_iterations = getattr(spd, "n_krylov_iterations", 0)
     if not success:
         message = _with_diagnosis(problem, x, message)
         if warn:
@@ -363,6 +374,9 @@ def analyse_kkt(problem, H, HC, J, spd: SPDSolver, analyse: bool = True) -> SPDS
     fill-reducing ordering and the expected pattern, as :func:`kkt_newton` makes them at its first iteration,
     and (``analyse``) the symbolic analysis. ``H``, ``HC``, ``J``: the structures (values do not matter;
     ``HC``, ``J`` None without constraints). Returns ``spd``."""
+    if hasattr(spd, "analyse_problem"):
+        # Per-shape blocks (nric.time_multigrid): the layout and one block's ordering, never the whole path's.
+        return spd.analyse_problem(problem, H, HC, J)
     system = _AugmentedSystem(H, HC, J)
     # METIS on the quotient graph of the problem's groups (the length and angle of one edge in one shape) is
     # cheaper to compute; on the full graph it gives the factor with less fill, which pays from about 2e4
@@ -462,10 +476,12 @@ def _line_search(problem, x, f, g, c, J, dx, nu, noise, m, stats, factor, rho):
         return x_try, 1.0
     if m and np.isfinite(f_try):
         # Second-order correction: pull the trial point back onto the constraints with the same factor.
-        dx_soc, _ = _solve_kkt(factor, J, rho, np.zeros_like(g), c_try, np.zeros(m), stats=stats)
-        x_soc = x_try + dx_soc
-        if merit_at(x_soc)[0] <= phi + 1e-4 * slope + slack:
-            return x_soc, 1.0
+        try:
+            dx_soc, _ = _solve_kkt(factor, J, rho, np.zeros_like(g), c_try, np.zeros(m), stats=stats)
+        except NotPositiveDefiniteError:  # an iterative M^-1 met negative curvature: no correction, backtrack
+            dx_soc = None
+        if dx_soc is not None and merit_at(x_try + dx_soc)[0] <= phi + 1e-4 * slope + slack:
+            return x_try + dx_soc, 1.0
     alpha = 1.0
     while alpha >= 1e-10:
         alpha *= 0.5
@@ -510,6 +526,7 @@ def _hand_over(problem, x, lam, reason, stats, spd, projector, t_start, tol_cons
     stats.n_iterations += al.stats.n_iterations
     stats.n_inner_iterations += al.stats.n_inner_iterations
     stats.n_factorizations = spd.n_factorizations + al.stats.n_factorizations
+    stats.n_krylov_iterations = getattr(spd, "n_krylov_iterations", 0)
     message = f"KKT-Newton: {reason}; augmented Lagrangian from the best iterate: {al.message}"
     x_out, lam_out, viol, opt, fun = al.x, al.lam, al.constraint_violation, al.optimality, al.fun
     if not al.success and best[0] < max(viol / tol_constraint, opt / opt_tol):
@@ -628,7 +645,10 @@ def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_t
         if max_factorizations is not None and spd.n_factorizations >= max_factorizations:
             return None  # the solve's cap: no more attempts
         try:
-            factor = spd.factorize(system.assemble(H, HC, base * rho_factor, shift))
+            M = system.assemble(H, HC, base * rho_factor, shift)
+            # An iterative solver in time (nric.time_multigrid) builds its coarse operators from J and rho.
+            factor = spd.factorize(M, J, base * rho_factor) if getattr(spd, "wants_constraints", False) \
+                else spd.factorize(M)
         except NotPositiveDefiniteError:
             return None
         stats.max_shift = max(stats.max_shift, shift)
@@ -686,6 +706,12 @@ def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60, anc
     ``J`` can. A Tikhonov term ``delta (lam - anchor)`` with ``delta`` far below every other eigenvalue
     (``1e-10 / rho``) pins that part to ``anchor`` (the minimum-norm multipliers) without touching the rest.
     """
+    if rtol > 0 and hasattr(factor, "tol"):
+        # An iterative M^-1 (nric.time_multigrid) solves to a tenth of the step's own tolerance: measured on the
+        # finger and the plates to leave the Schur-MINRES iteration counts as with the exact factor (with a
+        # floor at 1e-12, about where the true residual stops falling). Solves with rtol = 0 (the second-order
+        # correction) keep the tolerance of the step before them.
+        factor.tol = max(rtol / 10, 1e-12)
     if J.shape[0] == 0:
         return -factor.solve(g), np.zeros(0)
     base = g + rho * (J.T @ c)
