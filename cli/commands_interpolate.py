@@ -47,6 +47,10 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--solver", choices=tuple(_SOLVERS), default="kkt",
                    help="for --method geodesic: kkt (Newton on the KKT system, default) or "
                         "augmented-lagrangian (the reference implementation's solver; 'al' for short)")
+    p.add_argument("--linear-solver", choices=("auto", "direct", "multigrid"), default="auto",
+                   help="for --solver kkt: direct (one Cholesky factor of the whole path), multigrid (PCG with "
+                        "a V-cycle in time over per-shape factors: memory linear in K), or auto (default; "
+                        "direct for now)")
     p.add_argument("--start", choices=("linear", "half", "least-squares"), default="linear",
                    help="initial path for the geodesic solver (default: linear NRIC blend)")
     weight = p.add_mutually_exclusive_group()
@@ -196,7 +200,7 @@ def _check_output_folder(out: Path, inputs, force: bool) -> None:
 _FLAGS = {"n_steps": "--steps", "method": "--method", "solver": "--solver", "start": "--start",
           "bending_weight": "--bending-weight", "bending_ratio": "--bending-ratio", "mu": "--mu", "lam": "--lambda",
           "tol": "--tol", "max_iter": "--max-iter", "max_time": "--max-time", "skip_tol": "--skip-tol",
-          "skip_rings": "--skip-rings", "isometric": "--isometric"}
+          "skip_rings": "--skip-rings", "isometric": "--isometric", "linear_solver": "--linear-solver"}
 
 
 def flag_message(message: str) -> str:
@@ -214,7 +218,8 @@ def _options(args) -> dict:
     return {"method": args.method, "solver": _SOLVERS[args.solver], "start": args.start,
             "bending_weight": args.bending_weight, "bending_ratio": args.bending_ratio, "mu": args.mu,
             "lam": args.lam, "tol": args.tol, "max_iter": args.max_iter, "max_time": args.max_time,
-            "skip_tol": args.skip_tol, "skip_rings": args.skip_rings, "isometric": args.isometric}
+            "skip_tol": args.skip_tol, "skip_rings": args.skip_rings, "isometric": args.isometric,
+            "linear_solver": args.linear_solver}
 
 
 def handle_interpolate(args) -> int:

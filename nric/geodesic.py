@@ -242,6 +242,7 @@ def interpolate(
     skip_tol: float | None = None,
     skip_rings: int | None = None,
     isometric: bool = False,
+    linear_solver: str = "auto",
 ) -> InterpolationResult:
     """Interpolate mesh A to mesh B (same faces ``F``) by ``n_steps`` segments.
 
@@ -294,6 +295,11 @@ def interpolate(
         have equal lengths to 1e-6 relative), optimised over the dihedral angles only.
     spd_backend : {"auto", "cvxopt", "cholespy", "superlu"}
         Sparse Cholesky used by the solvers (see :class:`nric.linalg.SPDSolver`).
+    linear_solver : {"auto", "direct", "multigrid"}
+        How ``solver="kkt"`` solves its KKT systems: ``"direct"``, one Cholesky factor of the whole path's
+        matrix (memory about ``(K - 1)^1.8``); ``"multigrid"``, PCG with a V-cycle in time over per-shape
+        factors (:mod:`nric.time_multigrid`: memory linear in K, 8-11 iterations per solve for K = 4..64).
+        ``"auto"`` (default) is ``"direct"`` for now. The report's ``settings`` say which ran and why.
     progress : callable(dict), optional
         Called after every solver iteration with the iteration record.
 
@@ -308,7 +314,8 @@ def interpolate(
     t0 = time.perf_counter()
     options = {"method": method, "solver": solver, "start": start, "bending_weight": bending_weight,
                "bending_ratio": bending_ratio, "mu": mu, "lam": lam, "tol": tol, "max_iter": max_iter,
-               "max_time": max_time, "skip_tol": skip_tol, "skip_rings": skip_rings, "isometric": isometric}
+               "max_time": max_time, "skip_tol": skip_tol, "skip_rings": skip_rings, "isometric": isometric,
+               "linear_solver": linear_solver}
     check_interpolate_options(n_steps, **options)  # before the meshes: the first error is the options'
     A, B = check_shapes(A, B)
     space = ShapeSpace(F, n_vertices=len(A), mu=mu, lam=lam, spd_backend=spd_backend)

@@ -36,6 +36,7 @@ __all__ = ["ShapeSpace", "check_interpolate_options", "METHODS", "SOLVERS", "STA
 METHODS = ("geodesic", "linear", "nodal")
 SOLVERS = ("kkt", "augmented-lagrangian")
 STARTS = ("linear", "half", "least-squares")
+LINEAR_SOLVERS = ("auto", "direct", "multigrid")  # of the KKT-Newton path solve (see _choose_linear_solver)
 
 # Restricted solves only while the free part is at most this fraction of the edges (else the full problem: the
 # energy and reconstruction cost of the whole mesh is paid either way, so a large free part saves little).
@@ -45,7 +46,7 @@ _REGION_WORTH = 0.5
 # ---------------------------------------------------------------------------------------------- validation
 def check_interpolate_options(n_steps, *, method="geodesic", solver="kkt", start="linear", bending_weight=None,
                               bending_ratio=None, mu=1.0, lam=1.0, tol=None, max_iter=None, max_time=None,
-                              skip_tol=None, skip_rings=None, isometric=False) -> int:
+                              skip_tol=None, skip_rings=None, isometric=False, linear_solver="auto") -> int:
     """Check the options of :meth:`ShapeSpace.interpolate` (without the meshes); returns ``n_steps`` as int.
 
     Every message begins with the name of the argument it is about (the CLI maps those names to its flags).
@@ -60,6 +61,8 @@ def check_interpolate_options(n_steps, *, method="geodesic", solver="kkt", start
         raise NRICError(f"method must be one of {METHODS}, got {method!r}")
     if solver not in SOLVERS:
         raise NRICError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    if linear_solver not in LINEAR_SOLVERS:
+        raise NRICError(f"linear_solver must be one of {LINEAR_SOLVERS}, got {linear_solver!r}")
     if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
         raise NRICError(f"n_steps must be an integer >= 1, got {n_steps!r}")
     for name, value, lowest in (("mu", mu, "> 0"), ("lam", lam, ">= 0")):
@@ -335,10 +338,17 @@ class ShapeSpace:
             yield spd
 
     def solve(self, problem, x0, *, solver="kkt", tol=None, max_iter=None, spd_backend=None, callback=None,
-              max_time=None, start_only=False, spd=None):
+              max_time=None, start_only=False, spd=None, linear_solver="direct"):
         """Solve a problem of this space (see :func:`_run_solver`); the KKT solver reuses the analysis of the
-        problem's pattern unless ``spd`` is given."""
+        problem's pattern unless ``spd`` is given. ``linear_solver="multigrid"``: the KKT matrices of a path
+        problem by PCG with the V-cycle in time (:class:`nric.time_multigrid.TimeMultigridSolver`)."""
         backend = self.spd_backend if spd_backend is None else spd_backend
+        if linear_solver not in ("direct", "multigrid"):
+            raise NRICError(f"linear_solver must be 'direct' or 'multigrid', got {linear_solver!r}")
+        if solver == "kkt" and spd is None and problem.n and linear_solver == "multigrid":
+            from .time_multigrid import TimeMultigridSolver
+
+            spd = TimeMultigridSolver.for_problem(problem, backend)
         if solver == "kkt" and spd is None and problem.n:
             with self.kkt_factorization(problem, backend) as lent:
                 return _run_solver(problem, x0, solver, tol, max_iter, backend, callback, max_time, start_only,
@@ -412,7 +422,8 @@ class ShapeSpace:
                     lam: float | None = None, tol: float | None = None, max_iter: int | None = None,
                     spd_backend: str | None = None, progress=None, bending_ratio: float | None = None,
                     max_time: float | None = None, skip: bool = True, skip_tol: float | None = None,
-                    skip_rings: int | None = None, isometric: bool = False, _t0: float | None = None):
+                    skip_rings: int | None = None, isometric: bool = False, linear_solver: str = "auto",
+                    _t0: float | None = None):
         """Interpolate A to B by ``n_steps`` segments: :func:`nric.interpolate` on this space (same options;
         ``mu``, ``lam``, ``spd_backend`` and the bending weight default to the space's).
 
@@ -428,7 +439,7 @@ class ShapeSpace:
         n_steps = check_interpolate_options(
             n_steps, method=method, solver=solver, start=start, bending_weight=bending_weight,
             bending_ratio=bending_ratio, mu=mu, lam=lam, tol=tol, max_iter=max_iter, max_time=max_time,
-            skip_tol=skip_tol, skip_rings=skip_rings, isometric=isometric)
+            skip_tol=skip_tol, skip_rings=skip_rings, isometric=isometric, linear_solver=linear_solver)
         if method != "geodesic" and solver != "kkt":
             warnings.warn(f"interpolate: solver={solver!r} applies to method='geodesic' only; method={method!r} "
                           "uses Newton's method", UserWarning, stacklevel=2)
@@ -443,6 +454,7 @@ class ShapeSpace:
                          "isometric": bool(isometric)})
         job = _Job(self, A, B, n_steps, method, solver, start, start_frames, settings, tol, max_iter,
                    self.spd_backend if spd_backend is None else spd_backend, progress, max_time, t0)
+        job.linear_solver = linear_solver
         if method == "linear":
             job.linear()
         elif method == "geodesic":
@@ -467,6 +479,7 @@ class _Job:
         self.energy = space.energy(settings["bending_weight"], settings["mu"], settings["lambda"])
         self.zA, self.zB = to_nric(A, self.topo), to_nric(B, self.topo)
         self.sres = self.sres2 = None
+        self.linear_solver = "auto"
 
     def _solve_nodal(self, start_positions, max_time):
         from .nodal_path import solve_nodal_geodesic
@@ -506,8 +519,17 @@ class _Job:
             solve_needed = problem.n > 0 and not skip_note
             spd = None
             if solve_needed and self.solver == "kkt":
-                # Set-up, reused by the next call of this pattern: structures, ordering, symbolic analysis.
-                spd = lent.enter_context(self.space.kkt_factorization(problem, self.spd_backend))
+                choice, why = _choose_linear_solver(self.linear_solver, problem)
+                self.settings["linear_solver"], self.settings["linear_solver_reason"] = choice, why
+                if choice == "multigrid":
+                    from .time_multigrid import TimeMultigridSolver
+
+                    # Per-shape blocks: no whole-path ordering or analysis (the block ordering is made at the
+                    # first factorisation).
+                    spd = TimeMultigridSolver.for_problem(problem, self.spd_backend)
+                else:
+                    # Set-up, reused by the next call of this pattern: structures, ordering, symbolic analysis.
+                    spd = lent.enter_context(self.space.kkt_factorization(problem, self.spd_backend))
             self.t_setup = time.perf_counter()
             if not solve_needed:
                 # Nothing to solve: every inner shape is the common NRIC (a given start path is not the answer).
@@ -522,6 +544,12 @@ class _Job:
                                         spd=spd)
                 x = self.sres.x
                 self.success, self.message = self.sres.success, self.sres.message
+                if getattr(spd, "wants_constraints", False):
+                    self.settings["linear_solver_stats"] = {
+                        "pcg_iterations": int(self.sres.stats.n_krylov_iterations),
+                        "pcg_unconverged_solves": int(spd.n_unconverged),
+                        "block_factorizations": int(spd.n_block_factorizations),
+                        "time_levels": [int(k) for k in (spd.levels_used or [])]}
                 self.iters, self.nfac = self.sres.stats.n_iterations, self.sres.stats.n_factorizations
         Z = problem.path(x).numpy()
         self.t_opt = time.perf_counter()
@@ -613,6 +641,20 @@ class _Job:
                          "reconstruction": self.t_rec - self.t_opt, "total": t_end - self.t0},
             settings=self.settings, solver_result=self.sres, step_energies_membrane=parts["membrane"].numpy(),
             step_energies_bending=parts["bending"].numpy(), history=history)
+
+
+def _choose_linear_solver(requested, problem):
+    """``(choice, reason)``: the linear solver of the KKT-Newton path solve, "direct" (the whole-path Cholesky
+    factor) or "multigrid" (PCG with the V-cycle in time, :mod:`nric.time_multigrid`).
+
+    "auto" is "direct" for now: the per-shape multigrid wins in memory from K = 4 on (finger) but in time only
+    from about K = 16 (/tmp/research17/REPORT.md, measured on captured steps, not yet in whole solves of the
+    library), and the direct solver's results are the reference every test pins."""
+    if requested == "auto":
+        return "direct", "auto: the direct whole-path factor (no automatic switch to multigrid yet)"
+    if requested == "multigrid" and len(problem.free_shapes) < 1:
+        return "direct", "multigrid asked for, but there are no inner shapes"
+    return requested, "asked for"
 
 
 def _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, coordinate_scale=None):

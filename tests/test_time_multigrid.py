@@ -1,0 +1,218 @@
+"""PCG with the V-cycle in time (nric.time_multigrid) as the linear solver of the KKT-Newton path solve."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from conftest import REPO
+
+from nric.errors import NRICError
+from nric.io import load_mesh
+from nric.linalg import NotPositiveDefiniteError
+from nric.optim import kkt_newton
+from nric.optim.sqp import _AugmentedSystem
+from nric.space import ShapeSpace, check_interpolate_options, to_nric
+from nric.time_multigrid import TimeMultigridSolver, pcg, time_interpolation
+
+
+def _pair(name):
+    files = {"plate": ("plate/plate_rolledA.ply", "plate/plate_rolledB.ply"),
+             "bar": ("bar/bar_straight.ply", "bar/bar_twisted.ply")}[name]
+    A, F = load_mesh(REPO / "data" / files[0])
+    B, _ = load_mesh(REPO / "data" / files[1])
+    return A, B, F
+
+
+@pytest.fixture(scope="module")
+def first_step():
+    """The first Newton step's M = H_f + rho J^T J of the plate, K = 8, at the linear blend (zero multipliers,
+    the library's rho rule), with the problem."""
+    from nric.geodesic import start_path
+
+    A, B, F = _pair("plate")
+    space = ShapeSpace(F, n_vertices=len(A))
+    zA, zB = to_nric(A, space.topo), to_nric(B, space.topo)
+    K = 8
+    problem = space.path_problem(zA, zB, K, bending_weight=space.resolve_weight(A, B, None, None)["bending_weight"])
+    x0 = problem.x_from_path(start_path(zA, zB, K, "linear"))
+    _, _, H = problem.objective(x0, 2)
+    _, J = problem.constraints(x0, 1)
+    system = _AugmentedSystem(H, None, J)
+    system.new_iterate(J)
+    rho = system.choose_rho(H, None, 1e4)
+    M = system.assemble(H, None, rho, 0.0)
+    problem.x_start = x0
+    return problem, M, J, rho
+
+
+def _reference_interpolation(K, Kc):
+    """The research prototype's loop (/tmp/research17/precond.py, interp)."""
+    c = np.round(np.arange(Kc + 1) * K / Kc).astype(int)
+    W = np.zeros((K - 1, Kc - 1))
+    for j in range(Kc):
+        a, b = c[j], c[j + 1]
+        for k in range(a, b + 1):
+            t = (k - a) / (b - a)
+            if 1 <= k <= K - 1:
+                if 1 <= j <= Kc - 1:
+                    W[k - 1, j - 1] = max(W[k - 1, j - 1], 1 - t)
+                if 1 <= j + 1 <= Kc - 1:
+                    W[k - 1, j] = max(W[k - 1, j], t)
+    return W
+
+
+@pytest.mark.parametrize("K", [3, 4, 5, 7, 8, 14, 16, 33])
+def test_time_interpolation_nested_hats(K):
+    Kc = (K + 1) // 2
+    W = time_interpolation(K, Kc)
+    np.testing.assert_array_equal(W, _reference_interpolation(K, Kc))
+    # each fine node between two consecutive coarse nodes: W^T T W of a tridiagonal T is tridiagonal again
+    T = np.diag(np.ones(K - 1)) + np.diag(np.ones(K - 2), 1) + np.diag(np.ones(K - 2), -1)
+    C = W.T @ T @ W
+    assert np.all(np.triu(C, 2) == 0)
+
+
+def test_coarse_operator_is_the_kkt_coarse_operator(first_step):
+    """The block-wise coarse level equals P^T H_L P + rho sum_j J_c,j^T J_c,j / N_j formed from whole-path
+    products (what the research prototype did)."""
+    problem, M, J, rho = first_step
+    solver = TimeMultigridSolver.for_problem(problem)
+    factor = solver.factorize(M, J, rho)
+    assert solver.levels_used == [8, 4, 2]
+    nb, nf, mb = solver.layout
+    W = time_interpolation(8, 4)
+    P = sp.kron(sp.csr_matrix(W), sp.identity(nf), format="csr")
+    H = M - rho * (J.T @ J)
+    w1 = W.sum(axis=1)
+    Jb = [J[k * mb:(k + 1) * mb, k * nf:(k + 1) * nf] for k in range(nb)]
+    N = W.T @ w1
+    Jc = [sum(W[k, j] * w1[k] * Jb[k] for k in range(nb)) for j in range(3)]
+    Ac = (P.T @ H @ P + rho * sp.block_diag([Jc[j].T @ Jc[j] / N[j] for j in range(3)])).toarray()
+    lev = factor.levels[1]
+    blocks = [[None] * 3 for _ in range(3)]
+    for k in range(3):
+        blocks[k][k] = lev.diag[k]
+        if k < 2:
+            blocks[k][k + 1], blocks[k + 1][k] = lev.upper[k], lev.lower[k]
+    mine = sp.bmat(blocks).toarray()
+    assert np.abs(mine - Ac).max() <= 1e-10 * np.abs(Ac).max()
+
+
+def test_vcycle_is_symmetric_positive_definite(first_step):
+    problem, M, J, rho = first_step
+    factor = TimeMultigridSolver.for_problem(problem).factorize(M, J, rho)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        x, y = rng.standard_normal(M.shape[0]), rng.standard_normal(M.shape[0])
+        Bx, By = factor.precondition(x), factor.precondition(y)
+        assert abs(x @ By - y @ Bx) <= 1e-12 * np.linalg.norm(x) * np.linalg.norm(By)
+        assert x @ Bx > 0 and y @ By > 0
+
+
+@pytest.mark.parametrize("tol", [1e-6, 1e-10])
+def test_pcg_solves_to_the_tolerance(first_step, tol):
+    problem, M, J, rho = first_step
+    solver = TimeMultigridSolver.for_problem(problem)
+    factor = solver.factorize(M, J, rho)
+    factor.tol = tol
+    rng = np.random.default_rng(1)
+    for b in (rng.standard_normal(M.shape[0]), J.T @ rng.standard_normal(J.shape[0])):
+        x = factor.solve(b)
+        assert np.linalg.norm(b - M @ x) <= 10 * tol * np.linalg.norm(b)
+    # K-independent counts (the research: 8-11 to 1e-10); far fewer than block Gauss-Seidel alone (~24 at K = 8)
+    assert 0 < factor.n_iterations <= 2 * 14 and solver.n_krylov_iterations == factor.n_iterations
+    assert factor.n_unconverged == 0
+
+
+def test_indefinite_block_is_detected(first_step):
+    """A shift past the smallest eigenvalue of a diagonal block: its factorisation fails, which proves M is
+    not positive definite (a principal submatrix)."""
+    problem, M, J, rho = first_step
+    nf = problem.n_free
+    block = M[:nf, :nf].toarray()
+    lowest = np.linalg.eigvalsh(block)[0]
+    assert lowest > 0
+    shifted = (M - 1.01 * lowest * sp.identity(M.shape[0])).tocsr()
+    with pytest.raises(NotPositiveDefiniteError):
+        TimeMultigridSolver.for_problem(problem).factorize(shifted, J, rho)
+
+
+def test_indefinite_with_spd_blocks_is_detected_by_pcg():
+    """Block tridiagonal 2 I / -1.8 I: every block SPD, M indefinite (eigenvalues 2 - 3.6 cos(k pi / 8));
+    PCG's curvature test reports it."""
+    nb, nf = 7, 5
+    D, O = 2.0 * np.eye(nf), -1.8 * np.eye(nf)
+    M = sp.bmat([[D if i == j else (O if abs(i - j) == 1 else None) for j in range(nb)] for i in range(nb)],
+                format="csr")
+    assert np.linalg.eigvalsh(M.toarray())[0] < 0
+    solver = TimeMultigridSolver("auto", n_blocks=nb, block_size=nf, constraint_block=0)
+    factor = solver.factorize(M)
+    with pytest.raises(NotPositiveDefiniteError, match="p\\^T M p"):
+        factor.solve(np.random.default_rng(2).standard_normal(nb * nf))
+    # and the SPD neighbour (off-diagonal -0.9 I) solves
+    M_spd = sp.bmat([[D if i == j else (0.5 * O if abs(i - j) == 1 else None) for j in range(nb)]
+                     for i in range(nb)], format="csr")
+    b = np.ones(nb * nf)
+    x, it = pcg(M_spd, b, solver.factorize(M_spd).precondition, 1e-12, 100)
+    assert it > 0 and np.linalg.norm(M_spd @ x - b) <= 1e-11 * np.linalg.norm(b)
+
+
+def test_negative_curvature_in_a_solve_runs_the_inertia_correction(first_step):
+    """kkt_newton treats NotPositiveDefiniteError from a solve like a failed factorisation: the next attempt is
+    shifted, and the solve still converges."""
+    problem = first_step[0]
+
+    class Flaky(TimeMultigridSolver):
+        raised = 0
+
+        def factorize(self, M, J=None, rho=0.0):
+            factor = super().factorize(M, J, rho)
+            if not Flaky.raised:
+                Flaky.raised = 1
+
+                def solve(b):
+                    raise NotPositiveDefiniteError("PCG: p^T M p <= 0 (simulated)")
+
+                factor.solve = solve
+            return factor
+
+    res = kkt_newton(problem, problem.x_start, spd=Flaky.for_problem(problem), warn=False)
+    assert Flaky.raised and res.success and res.stats.max_shift > 0
+
+
+@pytest.mark.parametrize("name", ["plate", "bar"])
+def test_multigrid_interpolation_matches_direct(name):
+    A, B, F = _pair(name)
+    space = ShapeSpace(F, n_vertices=len(A))
+    direct = space.interpolate(A, B, 8, linear_solver="direct")
+    mg = space.interpolate(A, B, 8, linear_solver="multigrid")
+    assert direct.success and mg.success
+    assert abs(mg.path_energy - direct.path_energy) <= 1e-10 * direct.path_energy
+    assert mg.max_integrability_violation <= 1e-9
+    assert direct.iterations <= mg.iterations <= direct.iterations + 1
+    assert mg.settings["linear_solver"] == "multigrid" and direct.settings["linear_solver"] == "direct"
+    stats = mg.settings["linear_solver_stats"]
+    assert stats["pcg_iterations"] > 0 and stats["pcg_unconverged_solves"] == 0 and stats["time_levels"] == [8, 4, 2]
+    assert mg.solver_result.stats.n_krylov_iterations == stats["pcg_iterations"]
+    assert direct.solver_result.stats.n_krylov_iterations == 0
+    report = mg.report()
+    assert report["settings"]["linear_solver_reason"] == "asked for"
+
+
+def test_auto_is_direct_and_bad_names_are_refused():
+    A, B, F = _pair("plate")
+    r = ShapeSpace(F, n_vertices=len(A)).interpolate(A, B, 4)
+    assert r.settings["linear_solver"] == "direct" and r.settings["linear_solver_reason"].startswith("auto")
+    with pytest.raises(NRICError, match="linear_solver"):
+        check_interpolate_options(4, linear_solver="cg")
+
+
+def test_space_solve_takes_the_linear_solver(first_step):
+    problem = first_step[0]
+    A, B, F = _pair("plate")
+    space = ShapeSpace(F, n_vertices=len(A))
+    mg = space.solve(problem, problem.x_start, linear_solver="multigrid")
+    direct = space.solve(problem, problem.x_start)
+    assert mg.success and mg.stats.n_krylov_iterations > 0 and direct.stats.n_krylov_iterations == 0
+    assert abs(mg.fun - direct.fun) <= 1e-10 * direct.fun
+    with pytest.raises(NRICError, match="linear_solver"):
+        space.solve(problem, problem.x_start, linear_solver="auto")
