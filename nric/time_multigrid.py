@@ -168,7 +168,12 @@ class TimeMultigridFactor:
         X = lev.sweep(R, np.zeros_like(R), range(lev.nb), zero_start=True)
         if level + 1 < len(self.levels):
             W = self.Ws[level]
-            residual = R - lev.matvec(X)
+            # After a forward sweep from zero, A_kk x_k = r_k - A_k,k-1 x_k-1 holds exactly, so the residual of
+            # block k is -A_k,k+1 x_k+1 alone: one product per block instead of a whole matvec (finger K = 4:
+            # the products took a third of the cycle).
+            residual = np.zeros_like(R)
+            for k in range(lev.nb - 1):
+                residual[k] = -(lev.upper[k] @ X[k + 1])
             X += W @ self._cycle(level + 1, W.T @ residual)
         return lev.sweep(R, X, range(lev.nb - 1, -1, -1))
 
@@ -265,6 +270,8 @@ class TimeMultigridSolver:
         self.levels_used = None  # time grids (segments) of the last factor's hierarchy
         self._pattern = None
         self._slots = {}  # (level, block) -> SPDSolver with the shared ordering and its own symbolic analysis
+        self._block_map = None  # where the entries of the last M's structure go (see _blocks)
+        self._jacobian_map = None  # the same for J (see _jacobian_blocks)
 
     @classmethod
     def for_problem(cls, problem, backend="auto", **options):
@@ -328,18 +335,25 @@ class TimeMultigridSolver:
         return solver
 
     def _blocks(self, M):
-        """``(Ad, Ao)``: the diagonal and upper off-diagonal blocks of ``M`` as data on the block pattern, or
-        None if ``M`` has entries outside it."""
+        """``(Ad, Ao)``: the diagonal and upper off-diagonal blocks of ``M`` (csr) as data on the block pattern,
+        or None if ``M`` has entries outside it."""
         nb, nf, _ = self.layout
-        br, bc, key, data = _local_keys(M, nf)
-        d = bc - br
-        far = np.abs(d) > 1
-        if np.any(data[far] != 0):
+        cache = self._block_map
+        if cache is not None and cache[0] is self._pattern and np.array_equal(cache[1], M.indptr) and \
+                np.array_equal(cache[2], M.indices):
+            far, br, d, slot = cache[3:]  # the same structure as the last M (every Newton step, in practice)
+        else:
+            br, bc, key, _ = _local_keys(M, nf)  # coo of a csr matrix keeps the order of M.data
+            d = bc - br
+            far = np.abs(d) > 1
+            slot = self._pattern.slots(key[~far])
+            if slot is None:
+                return None
+            br, d = br[~far], d[~far]
+            self._block_map = (self._pattern, M.indptr.copy(), M.indices.copy(), far, br, d, slot)
+        if np.any(M.data[far] != 0):
             raise NRICError("TimeMultigridSolver: the matrix is not block tridiagonal in time")
-        slot = self._pattern.slots(key[~far])
-        if slot is None:
-            return None
-        br, d, data = br[~far], d[~far], data[~far]
+        data = M.data[~far]
         Ad = np.zeros((nb, self._pattern.nnz))
         Ao = np.zeros((max(nb - 1, 0), self._pattern.nnz))
         on = d == 0
@@ -351,15 +365,22 @@ class TimeMultigridSolver:
     def _jacobian_blocks(self, J):
         """``(Jd, pattern)``: the shape blocks of the block diagonal ``J`` as data on their union pattern."""
         nb, nf, mb = self.layout
-        br, bc, key, data = _local_keys(J, nf, mb)
-        if np.any((br != bc) & (data != 0)):
+        J = _canonical(J)
+        cache = self._jacobian_map
+        if cache is not None and np.array_equal(cache[0], J.indptr) and np.array_equal(cache[1], J.indices):
+            keep, br, slot, pattern, n_keys = cache[2:]
+        else:
+            br, bc, key, _ = _local_keys(J, nf, mb)
+            keep = br == bc
+            ukeys, slot = np.unique(key[keep], return_inverse=True)
+            br, n_keys = br[keep], len(ukeys)
+            pattern = np.divmod(ukeys, nf)
+            self._jacobian_map = (J.indptr.copy(), J.indices.copy(), keep, br, slot, pattern, n_keys)
+        if np.any(J.data[~keep] != 0):
             raise NRICError("TimeMultigridSolver: the constraint Jacobian is not block diagonal in time")
-        keep = br == bc
-        ukeys, slot = np.unique(key[keep], return_inverse=True)
-        Jd = np.zeros((nb, len(ukeys)))
-        np.add.at(Jd, (br[keep], slot), data[keep])
-        rows, cols = np.divmod(ukeys, nf)
-        return Jd, (rows, cols)
+        Jd = np.zeros((nb, n_keys))
+        Jd[br, slot] = J.data[keep]
+        return Jd, pattern
 
     def _gram(self, jdata, jpattern):
         """``J_c^T J_c`` of one block given by its data on the Jacobian block pattern, as data on the block
@@ -384,7 +405,7 @@ class TimeMultigridSolver:
         if self.layout is None:
             raise NRICError("TimeMultigridSolver: no block layout (use for_problem or analyse_problem)")
         self.n_factorizations += 1
-        M = sp.csr_matrix(M)
+        M = _canonical(M)
         if not np.all(np.isfinite(M.data)):
             raise NotPositiveDefiniteError("matrix has non-finite entries")
         nb, nf, mb = self.layout
@@ -452,6 +473,16 @@ def _coarse_blocks(W, Hd, Ho, transpose):
     Hco = ((W[:, :-1] * W[:, 1:]).T @ Hd + (Wd[:, :-1] * Wn[:, 1:]).T @ Ho
            + (Wn[:, :-1] * Wd[:, 1:]).T @ HoT)
     return Hcd, Hco
+
+
+def _canonical(A) -> sp.csr_matrix:
+    """``A`` as csr without duplicate or unsorted entries (the block maps scatter ``A.data`` by position; a
+    copy where ``A`` needs changes, so the caller's matrix is left as it is)."""
+    A = sp.csr_matrix(A)
+    if not A.has_canonical_format:
+        A = A.copy()
+        A.sum_duplicates()
+    return A
 
 
 def _ones(A) -> sp.csr_matrix:
