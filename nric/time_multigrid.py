@@ -296,6 +296,10 @@ class TimeMultigridSolver:
         ``HC``, ``J`` (values do not matter). Returns ``self``."""
         if self.layout is None:
             self._layout_from(problem)
+        if self._pattern is not None:
+            # Analysed already (kkt_newton asks again while ``ordering`` is None, i.e. without pymetis): keep
+            # the block solvers and their symbolic analyses.
+            return self
         P = _ones(H) + sp.identity(H.shape[0], format="csr")
         if HC is not None:
             P = P + _ones(HC)

@@ -136,7 +136,8 @@ def test_indefinite_block_is_detected(first_step):
         TimeMultigridSolver.for_problem(problem).factorize(shifted, J, rho)
 
 
-def test_indefinite_with_spd_blocks_is_detected_by_pcg():
+@pytest.mark.parametrize("backend", ["auto", "superlu"])
+def test_indefinite_with_spd_blocks_is_detected_by_pcg(backend):
     """Block tridiagonal 2 I / -1.8 I: every block SPD, M indefinite (eigenvalues 2 - 3.6 cos(k pi / 8));
     PCG's curvature test reports it."""
     nb, nf = 7, 5
@@ -144,7 +145,7 @@ def test_indefinite_with_spd_blocks_is_detected_by_pcg():
     M = sp.bmat([[D if i == j else (O if abs(i - j) == 1 else None) for j in range(nb)] for i in range(nb)],
                 format="csr")
     assert np.linalg.eigvalsh(M.toarray())[0] < 0
-    solver = TimeMultigridSolver("auto", n_blocks=nb, block_size=nf, constraint_block=0)
+    solver = TimeMultigridSolver(backend, n_blocks=nb, block_size=nf, constraint_block=0)
     factor = solver.factorize(M)
     with pytest.raises(NotPositiveDefiniteError, match="p\\^T M p"):
         factor.solve(np.random.default_rng(2).standard_normal(nb * nf))
