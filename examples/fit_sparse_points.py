@@ -8,9 +8,9 @@ admissible by construction); the loss is
 
 the shell energy ``W`` (membrane + bending, :class:`nric.nn.ShellEnergyModule`) keeping the rest of the sheet
 elastic and the integrability residual ``G`` keeping ``z`` the NRIC of a mesh. ``X`` is integrated from ``z``
-along the dual tree and moved by the shape's learnable rigid placement (NRIC know shapes only up to a rigid
-motion); the target is first moved rigidly to put its seed face where the sheet's is, so that the fit starts
-from a placement that matches it.
+along the dual tree from its seed face, which stays where it is in the flat sheet (``placement=False``: NRIC know
+shapes only up to a rigid motion); the target is first moved rigidly to put its seed face where the sheet's is,
+so that the fit starts from a placement that matches it.
 
 Run ``python examples/fit_sparse_points.py [--steps N] [--out DIR]``; it prints the marker error, the error of
 all vertices (the markers fix only 12 of 121) and the integrability residual, and with ``--out`` writes the
@@ -47,7 +47,10 @@ def main(steps: int = 400, resolution: int = 10, n_markers: int = 12, alpha: flo
     """Run the fit; returns the final numbers (also printed with ``verbose``)."""
     torch.manual_seed(0)
     V, F = shapes.grid(resolution, resolution)
-    shape = NRICShape(V, F)
+    # The target is aligned to the seed face below, so the seed face stays where it is: a learnable placement
+    # would add a rigid motion that six markers hardly fix (measured: the reduced fit's marker error 0.027 ->
+    # 0.10 of the start's with it).
+    shape = NRICShape(V, F, placement=False)
     seed_face = shape.topo.faces[shape.topo.dual_tree.seeds[0]]
     target = _align_seed_face(shapes.roll(V, 0.3, axis=0), V, seed_face)
     rng = np.random.default_rng(1)
