@@ -132,7 +132,7 @@ def test_cli_skip_options(tmp_path, capsys):
     code, _, err = run(capsys, "interpolate", a, b, "-K", 3, "--out", tmp_path / "x", "--start-from", out)
     assert code == 2 and "expected 4 frames" in err
     code, _, err = run(capsys, "interpolate", a, b, "-K", 4, "--out", tmp_path / "y", "--isometric")
-    assert code == 2 and "isometric=True needs ends with equal edge lengths" in err
+    assert code == 2 and "--isometric needs ends with equal edge lengths" in err
 
 
 def test_edge_cases_of_skipping_found_in_review(tmp_path):
