@@ -51,7 +51,7 @@ def poses(n_poses: int, seed: int, n_around: int = 64, n_rings: int = 82):
     return np.stack(out), F
 
 
-def run_mean(inputs, F, start="average"):
+def run_mean(inputs, F, start="medoid"):
     """One mean (in the isolated process): the report and the NRIC and positions of the mean."""
     import torch
 
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, nargs="+", default=[1], help="one run per seed (pose set)")
     parser.add_argument("--n-around", type=int, default=64)
     parser.add_argument("--n-rings", type=int, default=82)
-    parser.add_argument("--start", choices=("average", "medoid"), default="average")
+    parser.add_argument("--start", choices=("average", "medoid"), default="medoid")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "bench_mean.csv")
     args = parser.parse_args(argv)
 

@@ -54,9 +54,10 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--tol", type=float, default=None, help="optimality tolerance, relative to the start")
     p.add_argument("--max-iter", type=int, default=None, help="iteration limit of the solver")
     p.add_argument("--max-time", type=float, default=None, help="wall-clock limit of the solver in seconds")
-    p.add_argument("--start", choices=("average", "medoid"), default="average",
-                   help="start of the solver: average (the weighted average of the inputs' NRIC, default) or "
-                        "medoid (the input closest to all in the weighted energy)")
+    p.add_argument("--start", choices=("average", "medoid"), default="medoid",
+                   help="start of the solver: medoid (the input closest to all in the weighted energy, default) or "
+                        "average (the weighted average of the inputs' NRIC: faster for close poses, may fail on "
+                        "poses far apart)")
     p.add_argument("--placement", default="inputs", metavar="inputs|INDEX",
                    help="rigid placement of the mean: 'inputs' (best fit to all inputs as placed, weighted; "
                         "default) or the index of an input (0-based) to lie on")

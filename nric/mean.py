@@ -18,10 +18,13 @@ Choices (and why):
 * **Bending weight**: given, from a bending ratio, or the default of :func:`nric.regime.resolve_shapes_bending_weight`,
   which counts every input alike (mean bounding-box diagonal, mean edge length), so it depends neither on the
   inputs' order nor on a rigid motion of any of them.
-* **Start**: ``"average"`` (default, the reference code's), the weighted average of the inputs' NRIC. Lengths so
-  averaged still satisfy every triangle inequality (they are linear), so the energy is finite there; the
-  average is not integrable in general, and KKT-Newton starts from the infeasible point. ``"medoid"``: the
-  input with the least ``sum_j w_j W[z_j, z_i]`` (feasible). Or positions ``(n_vertices, 3)``.
+* **Start**: ``"medoid"`` (default): the input with the least ``sum_j w_j W[z_j, z_i]``, a feasible start (``n``
+  batched evaluations of ``n`` energies each, memory linear in ``n``). ``"average"`` (the reference code's): the
+  weighted average of the inputs' NRIC; lengths so averaged still satisfy every triangle inequality (they are
+  linear), so the energy is finite there, but the average is not integrable in general and KKT-Newton starts
+  from an infeasible point: faster where the poses are close (10 poses of a 5186-vertex capsule: 3-4 against
+  4-5 iterations), but measured to fail on poses far apart (a limb bent by 0, 45 and 135 degrees: no
+  convergence in 100 iterations, against 13 from the medoid). Or positions ``(n_vertices, 3)``.
 * **Placement** of the reconstructed mean (frames method, exact for integrable NRIC): ``"inputs"`` (default)
   the rigid motion, per connected component, that fits it best to all inputs as placed, ``min sum_i w_i
   |R V + t - V_i|^2`` (Kabsch onto the weighted average of the inputs' positions): independent of the inputs'
@@ -151,7 +154,7 @@ class MeanResult:
 
 
 # ---------------------------------------------------------------------------------------------- validation
-def check_mean_options(n_inputs: int, *, weights=None, start="average", placement="inputs", bending_weight=None,
+def check_mean_options(n_inputs: int, *, weights=None, start="medoid", placement="inputs", bending_weight=None,
                        bending_ratio=None, mu=1.0, lam=1.0, tol=None, max_iter=None, max_time=None) -> np.ndarray:
     """Check the options of :meth:`nric.ShapeSpace.mean`; returns the weights ``(n_inputs,)`` as float64.
 
@@ -233,7 +236,8 @@ def _start_nric(start, Z, w, energy, topo):
     if isinstance(start, str):  # "medoid": every input against every input, one batched value-only evaluation
         with torch.no_grad():
             Zt = torch.from_numpy(Z)
-            W = energy.value(Zt[:, None, :], Zt[None, :, :], check=False).numpy()  # W[z_j, z_i] at (j, i)
+            # W[z_j, z_i] at (j, i), one row of n pairs at a time: memory linear in the number of inputs.
+            W = np.stack([energy.value(Zt[j].expand_as(Zt), Zt, check=False).numpy() for j in range(len(Z))])
         cost = w @ W
         return Z[int(np.argmin(cost))].copy(), "medoid"
     V0 = np.asarray(start, np.float64)
@@ -303,7 +307,7 @@ def _refine_in_positions(space, inputs, w, V_start, settings, tol, max_iter, max
 
 
 def space_mean(space, shapes, weights=None, *, bending_weight=None, bending_ratio=None, mu=None, lam=None,
-               start="average", placement="inputs", tol=None, max_iter=None, max_time=None, spd_backend=None,
+               start="medoid", placement="inputs", tol=None, max_iter=None, max_time=None, spd_backend=None,
                progress=None, _t0=None) -> MeanResult:
     """:meth:`nric.ShapeSpace.mean` (see there and the module docstring)."""
     from .coords import to_nric

@@ -372,3 +372,17 @@ def test_nn_closed_surface_and_size_dependent_weight(poses):
         with torch.no_grad():
             fd = (float((w * elastic_mean(X + h * d, F)).sum()) - float((w * elastic_mean(X - h * d, F)).sum())) / (2 * h)
         assert abs(fd - float((g * d).sum())) <= 1e-5 * abs(fd)
+
+
+def test_poses_far_apart_converge_from_the_default_start():
+    """A limb bent by 0, 45 and 135 degrees: from the average of the NRIC (the reference code's start) the solver
+    was measured not to converge in 100 iterations; the default start (the medoid) converges."""
+    import nric
+    from nric import shapes
+
+    V, F = shapes.capsule(n_around=16, n_rings=24, radius=0.25, length=2.0)
+    poses = [shapes.bend_limb(V, np.radians(a), joint=1.0, width=0.6, towards=0) for a in (0, 45, 135)]
+    result = nric.ShapeSpace(F).mean(poses)
+    assert result.success, result.message
+    assert result.settings["start"] == "medoid"
+    assert result.max_integrability_violation <= 1e-9

@@ -177,7 +177,7 @@ def _mean_one(X, w, positions, space, weights, start, solver_options, rho_ratio,
 
 
 def elastic_mean(inputs, F, weights=None, *, bending_weight=None, bending_ratio=None, mu=1.0, lam=1.0,
-                 start="average", rho_ratio: float = 1e4, spd_backend: str = "auto", return_info: bool = False,
+                 start="medoid", rho_ratio: float = 1e4, spd_backend: str = "auto", return_info: bool = False,
                  **solver_options):
     """NRIC of the elastic mean ``argmin_z sum_i w_i W[z_i, z]`` s.t. ``G(z) = 0``, differentiable in the inputs,
     the weights and the energy parameters.
