@@ -79,8 +79,10 @@ class _Pattern:
         self.n = n
         self.keys = keys
         rows, cols = np.divmod(keys, n)
-        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))]).astype(np.int64)
-        self.indices = cols.astype(np.int64)
+        # int32 where it fits: scipy then keeps these arrays in every block's csr instead of a copy per block
+        index = np.int32 if len(keys) < 2**31 - 1 else np.int64
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))]).astype(index)
+        self.indices = cols.astype(index)
         self.nnz = len(keys)
         slot = np.searchsorted(keys, cols * n + rows)
         if not np.array_equal(keys[np.minimum(slot, self.nnz - 1)], cols * n + rows):
@@ -113,17 +115,17 @@ class _Level:
     """One level of the hierarchy: ``nb`` diagonal blocks (factorised) and ``nb - 1`` upper off-diagonal
     blocks of a block tridiagonal SPD matrix, with block Gauss-Seidel sweeps."""
 
-    def __init__(self, pattern, Ad, Ao, factors, matrix=None):
+    def __init__(self, pattern, Ad, Ao, factors, keep_diagonal=False):
         self.nb = len(Ad)
         self.factors = factors
+        # Views of the rows of Ao (no copies): memory is what the cycle needs, the factors and these blocks.
         self.upper = [pattern.csr(Ao[k]) for k in range(self.nb - 1)]  # A_{k,k+1}
-        self.lower = [pattern.csr(Ao[k][pattern.transpose]) for k in range(self.nb - 1)]  # A_{k+1,k}
-        self.diag = [pattern.csr(Ad[k]) for k in range(self.nb)] if matrix is None else None
-        self.matrix = matrix  # the fine level multiplies with M itself
+        self.lower = [u.T for u in self.upper]  # A_{k+1,k} (a csc view)
+        # The diagonal blocks live in their factors; kept as matrices only on request (tests, matvec).
+        self.diag = [pattern.csr(Ad[k]) for k in range(self.nb)] if keep_diagonal else None
 
     def matvec(self, X):
-        if self.matrix is not None:
-            return (self.matrix @ X.reshape(-1)).reshape(X.shape)
+        """``A X`` (needs ``keep_diagonal``)."""
         Y = np.empty_like(X)
         for k in range(self.nb):
             y = self.diag[k] @ X[k]
@@ -271,6 +273,7 @@ class TimeMultigridSolver:
         self._pattern = None
         self._slots = {}  # (level, block) -> SPDSolver with the shared ordering and its own symbolic analysis
         self._block_map = None  # where the entries of the last M's structure go (see _blocks)
+        self.keep_blocks = False  # keep every level's diagonal blocks as matrices too (tests; more memory)
         self._jacobian_map = None  # the same for J (see _jacobian_blocks)
 
     @classmethod
@@ -342,29 +345,28 @@ class TimeMultigridSolver:
         """``(Ad, Ao)``: the diagonal and upper off-diagonal blocks of ``M`` (csr) as data on the block pattern,
         or None if ``M`` has entries outside it."""
         nb, nf, _ = self.layout
+        nnz = self._pattern.nnz
         cache = self._block_map
         if cache is not None and cache[0] is self._pattern and np.array_equal(cache[1], M.indptr) and \
                 np.array_equal(cache[2], M.indices):
-            far, br, d, slot = cache[3:]  # the same structure as the last M (every Newton step, in practice)
+            near, keep, target = cache[3:]  # the same structure as the last M (every Newton step, in practice)
         else:
             br, bc, key, _ = _local_keys(M, nf)  # coo of a csr matrix keeps the order of M.data
             d = bc - br
-            far = np.abs(d) > 1
-            slot = self._pattern.slots(key[~far])
+            near = np.abs(d) <= 1
+            keep = near & (d >= 0)  # the lower blocks are the transposes of the upper ones
+            slot = self._pattern.slots(key[keep])
             if slot is None:
                 return None
-            br, d = br[~far], d[~far]
-            self._block_map = (self._pattern, M.indptr.copy(), M.indices.copy(), far, br, d, slot)
-        if np.any(M.data[far] != 0):
+            # One flat position per kept entry in the stacked (diagonal k, upper k) rows: 8 bytes an entry.
+            target = (2 * br[keep] + d[keep]) * nnz + slot
+            near = None if near.all() else near
+            self._block_map = (self._pattern, M.indptr.copy(), M.indices.copy(), near, keep, target)
+        if near is not None and np.any(M.data[~near] != 0):
             raise NRICError("TimeMultigridSolver: the matrix is not block tridiagonal in time")
-        data = M.data[~far]
-        Ad = np.zeros((nb, self._pattern.nnz))
-        Ao = np.zeros((max(nb - 1, 0), self._pattern.nnz))
-        on = d == 0
-        Ad[br[on], slot[on]] = data[on]
-        up = d == 1
-        Ao[br[up], slot[up]] = data[up]
-        return Ad, Ao
+        stacked = np.zeros((2 * nb, nnz))
+        stacked.reshape(-1)[target] = M.data[keep]
+        return stacked[0::2], stacked[1:-1:2]
 
     def _jacobian_blocks(self, J):
         """``(Jd, pattern)``: the shape blocks of the block diagonal ``J`` as data on their union pattern."""
@@ -424,7 +426,7 @@ class TimeMultigridSolver:
             blocks = self._blocks(M)
         Ad, Ao = blocks
         factors = [self._factor(0, k, Ad[k]) for k in range(nb)]  # raises: a principal submatrix of M
-        levels, Ws, Ks = [_Level(self._pattern, Ad, Ao, factors, matrix=M)], [], [nb + 1]
+        levels, Ws, Ks = [_Level(self._pattern, Ad, Ao, factors, self.keep_blocks)], [], [nb + 1]
         if nb > 1:
             if has_J:
                 Jd, jpattern = self._jacobian_blocks(J)
@@ -453,7 +455,7 @@ class TimeMultigridSolver:
                     # A_c is not a principal submatrix or Galerkin product of M: its failure proves nothing
                     # about M. Stop the hierarchy above it (symmetric GS alone below: still SPD).
                     break
-                levels.append(_Level(self._pattern, Acd, Ho, coarse))
+                levels.append(_Level(self._pattern, Acd, Ho, coarse, self.keep_blocks))
                 Ws.append(W)
                 Ks.append(Kc)
                 Kl, level = Kc, level + 1

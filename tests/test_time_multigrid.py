@@ -76,6 +76,7 @@ def test_coarse_operator_is_the_kkt_coarse_operator(first_step):
     products (what the research prototype did)."""
     problem, M, J, rho = first_step
     solver = TimeMultigridSolver.for_problem(problem)
+    solver.keep_blocks = True
     factor = solver.factorize(M, J, rho)
     assert solver.levels_used == [8, 4, 2]
     nb, nf, mb = solver.layout
@@ -95,6 +96,10 @@ def test_coarse_operator_is_the_kkt_coarse_operator(first_step):
             blocks[k][k + 1], blocks[k + 1][k] = lev.upper[k], lev.lower[k]
     mine = sp.bmat(blocks).toarray()
     assert np.abs(mine - Ac).max() <= 1e-10 * np.abs(Ac).max()
+    # and the fine level holds M's blocks
+    fine = factor.levels[0]
+    X = np.random.default_rng(3).standard_normal((nb, nf))
+    assert np.abs(fine.matvec(X).reshape(-1) - M @ X.reshape(-1)).max() <= 1e-12 * np.abs(M).max() * np.abs(X).max()
 
 
 def test_vcycle_is_symmetric_positive_definite(first_step):
