@@ -108,258 +108,19 @@ def kkt_newton(
         statistics and history so far. Other exceptions of ``problem`` (``ZeroDivisionError``, ``IndexError``)
         are bugs and propagate; :class:`nric.errors.NRICInternalError` says that an invariant of the solver broke.
     """
-    x = np.array(x0, dtype=np.float64)
-    stats = SolverStats()
-    if spd is None:
-        spd = SPDSolver(spd_backend)
-    spd.n_factorizations = 0  # this solve's count (a reused solver has counted earlier ones)
-    if hasattr(spd, "n_krylov_iterations"):
-        spd.n_krylov_iterations = 0  # an iterative KKT solver (nric.time_multigrid): this solve's count
-    stats.spd_backend = spd.backend
-    m = problem.m
-    t_start = time.perf_counter()
-    max_factorizations = 10 * max_iter if max_factorizations is None else int(max_factorizations)
-
-    f, g, H = problem.objective(x, 2)
-    stats.n_function_evaluations += 1
-    stats.n_hessian_evaluations += 1
-    if not np.isfinite(f):
-        raise NRICError("kkt_newton: the objective is not finite at the start point x0")
-    if m:
-        c, J = problem.constraints(x, 1)
-        if not np.all(np.isfinite(c)):
-            raise NRICError("kkt_newton: the constraints are not finite at the start point x0")
-        if not np.all(np.isfinite(J.data)):
-            raise NRICError("kkt_newton: the constraint Jacobian is not finite at the start point x0")
-    else:
-        c, J = np.zeros(0), sp.csr_matrix((0, len(x)))
-    projector = _MultiplierProjector(spd.backend) if m else None
-    if m:
-        projector.update(J)
-    if lam0 is None:
-        lam0 = getattr(problem, "start_multipliers", "least-squares")
-    if isinstance(lam0, str):
-        if lam0 not in ("least-squares", "zero", "auto"):
-            raise NRICError(f"kkt_newton: lam0 must be an array of shape ({m},), 'least-squares', 'zero' or "
-                            f"'auto', got {lam0!r}")
-        if lam0 == "auto":
-            lam0 = "least-squares" if float(np.abs(c).max(initial=0.0)) <= 1e4 * tol_constraint else "zero"
-        lam = projector.least_squares(J, g) if (m and lam0 == "least-squares") else np.zeros(m)
-    else:
-        lam = np.array(lam0, dtype=np.float64)
-        if lam.shape != (m,):
-            raise NRICError(f"kkt_newton: lam0 must have shape (m,) = ({m},), got {np.shape(lam0)}")
-    scale = max(float(np.abs(g).max(initial=0.0)), abs(f) / max(float(np.abs(x).max(initial=0.0)), 1e-300))
-    scale = scale if scale > 0 else 1.0
-    noise = _Noise(m, c)
-    system = None  # assembles H_L + shift I + rho J^T J
-    memory = _ShiftMemory()
-    nu = 0.0  # l1 merit penalty
-    best = None
-    merits = []  # merit function value at every iterate, for the stall test
-    watch, watchdog_pause = None, 0  # watchdog state (see below) and iterations before it may start again
-    stalled = False
-    capped = False  # the factorisation cap ended an iteration
-    success, message, stuck = False, f"no convergence within {max_iter} iterations", None
-
-    def factorizations():  # of the KKT matrix: what the cap limits and the result reports
-        return spd.n_factorizations
-
-    try:
-        for it in range(max_iter + 1):
-            grad_L = g - J.T @ lam if m else g
-            viol = float(np.abs(c).max(initial=0.0))
-            opt = float(np.abs(grad_L).max(initial=0.0))
-            stats.history.append({"iteration": it, "f": float(f), "violation": viol, "optimality": opt,
-                                  "time": time.perf_counter() - t_start})
-            if callback is not None:
-                callback(it, x, stats.history[-1])
-            error = max(viol / tol_constraint, opt / (tol_optimality * scale))
-            if best is None or error < best[0]:
-                best = (error, x, f, g, c, J, lam, viol, opt)
-            if error <= 1.0:
-                success, message = True, f"converged in {it} iterations"
-                break
-            merits.append(f + nu * float(np.abs(c).sum()))
-            if it == max_iter:
-                break
-            if factorizations() >= max_factorizations:
-                message = f"factorisation limit of {max_factorizations} reached after {it} iterations"
-                break
-            if max_time is not None and time.perf_counter() - t_start > max_time:
-                message = f"time limit of {max_time:g} s reached after {it} iterations"
-                break
-            if watch is None and _stalled(merits, noise.merit(f, nu), [h["violation"] for h in stats.history],
-                                          [h["optimality"] for h in stats.history]):
-                _, x_b, _, g_b, c_b, J_b, lam_b, viol_b, opt_b = best
-                viol_floor, opt_floor = _precision_floor(problem, x_b, lam_b, g_b, c_b, J_b, m, stats)
-                if viol_b <= max(tol_constraint, 100 * viol_floor) and opt_b <= max(tol_optimality * scale,
-                                                                                    100 * opt_floor):
-                    success = True
-                    message = (f"converged to the precision floor in {it} iterations (max |c| = {viol_b:.2e}, "
-                               f"max |grad L| = {opt_b:.2e}; rounding alone moves them by {viol_floor:.1e} and "
-                               f"{opt_floor:.1e})")
-                    _, x, f, g, c, J, lam, viol, opt = best
-                else:
-                    stuck = (f"no progress for {_STALL_WINDOW} iterations above the precision floor "
-                             f"(rounding level {viol_floor:.1e} for |c|, {opt_floor:.1e} for |grad L|)")
-                    stalled = True
-                break
-            stats.n_iterations += 1
-
-            # The Hessian of L takes the multipliers of the last KKT solve as they are. Along exactly redundant
-            # constraints (six per shape on closed surfaces) they are pinned to the minimum-norm values by the
-            # solve's Tikhonov anchor; elsewhere, also along nearly redundant combinations, they are what the KKT
-            # system determines. Projecting them to damped minimum-norm values instead made the Hessian
-            # inexact there: finger K = 4 took 12 instead of 9 iterations, a 5186-vertex capsule 5 instead of 4.
-            HC = problem.constraint_hessian(x, lam) if m else None
-            Jm = J if m else None
-            if system is None or not system.matches(H, HC, Jm):
-                system = _AugmentedSystem(H, HC, Jm)
-                if spd.ordering is None:
-                    analyse_kkt(problem, H, HC, Jm, spd, analyse=False)
-            system.new_iterate(Jm)
-            accepted, newton = None, None
-            for attempt in range(1 + _MAX_RECOVERY):
-                # attempt 0: the Newton step; later attempts: a larger shift (shorter, more gradient-like steps,
-                # as a shrinking trust region would give) after a failed line search.
-                factor, shift, rho = _factorize_with_shift(system, H, HC, Jm, rho_ratio, memory, spd, stats,
-                                                           max_shift_tries, escalate=attempt,
-                                                           max_factorizations=max_factorizations)
-                if factor is None:
-                    if factorizations() >= max_factorizations:
-                        capped = True
-                    break
-                rtol = min(1e-3, max(viol, opt / scale) ** 2.0) if m else 0.0
-                try:
-                    dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam, stats=stats, rtol=rtol,
-                                             residual_floor=0.1 * tol_constraint,
-                                             anchor=projector.project(J, lam) if m else None)
-                except NotPositiveDefiniteError:
-                    # An iterative solver (nric.time_multigrid) met p^T M p <= 0: M is not positive definite
-                    # although its factorisation (of blocks) succeeded. That is a failed inertia test, as a
-                    # failed Cholesky is; the next attempt asks for a larger shift. (A direct factor never
-                    # raises here.)
-                    factor = None
-                    continue
-                # l1 merit: penalty above the multipliers' size makes dx a descent direction.
-                lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
-                nu = max(nu, 1.1 * lam_size + 1e-8)
-                if attempt == 0:
-                    newton = (x + dx, lam_new, float(g @ dx) - nu * float(np.abs(c).sum()))
-                    if watch is not None:  # watchdog: full Newton steps, judged against the saved point later
-                        accepted = (newton[0], 1.0)
-                        break
-                accepted = _line_search(problem, x, f, g, c, J, dx, nu, noise, m, stats, factor, rho)
-                if accepted is not None:
-                    break
-                if factorizations() >= max_factorizations:
-                    break
-            if watch is None and m and watchdog_pause == 0 and newton is not None and (
-                    accepted is None or accepted[1] < 1.0):
-                # The merit function rejected or cut the Newton step. Near a solution that is often the Maratos
-                # effect (or a merit too coarse for the step), not a bad step: take it anyway and check within
-                # _WATCHDOG steps that the merit has fallen below the saved point's; otherwise return there and
-                # take the cut step (Chamberlain, Powell, Lemarechal, Pedersen 1982). Seen membrane-dominated:
-                # step lengths of 2e-4 for 20 iterations, where full steps converge in four.
-                watch = {"state": (x, f, g, H, c, J, lam), "cut_step": accepted, "lam_cut": lam_new, "nu": nu,
-                         "f0": f, "c1": float(np.abs(c).sum()), "slope": newton[2], "left": _WATCHDOG,
-                         "residuals": (viol, opt)}
-                accepted = (newton[0], 1.0)
-                lam_new = newton[1]
-            elif watch is not None and newton is not None and accepted is not None:
-                lam_new = newton[1]
-            watchdog_pause = max(watchdog_pause - 1, 0)
-            if accepted is None and m and viol > tol_constraint:
-                accepted = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats)
-                if accepted is not None:
-                    lam_new = lam
-            if accepted is None and capped:
-                message = f"factorisation limit of {max_factorizations} reached after {it} iterations"
-                break
-            if accepted is None:
-                if factor is None:
-                    stuck = "the KKT matrix could not be made positive definite on the constraint null space"
-                else:
-                    stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
-                break
-            x_new, alpha = accepted
-            state = _evaluate(problem, x_new, m, stats, projector)
-            if watch is not None:
-                phi_new = state[1] + nu * float(np.abs(state[4]).sum()) if np.isfinite(state[1]) else np.inf
-                phi_saved = watch["f0"] + nu * watch["c1"]
-                if np.isfinite(phi_new):
-                    (v_new, o_new), (v_old, o_old) = _kkt_residuals(state, m, lam_new), watch["residuals"]
-                    improved = v_new <= v_old and o_new <= o_old
-                else:
-                    improved = False
-                if phi_new <= phi_saved + 1e-4 * watch["slope"] + noise.merit(watch["f0"], nu) or improved:
-                    watch = None  # the detour paid off: a lower merit, or both KKT residuals below the saved ones
-                else:
-                    watch["left"] -= 1
-                    if watch["left"] <= 0 or not np.isfinite(phi_new):
-                        x, f, g, H, c, J, lam = watch["state"]
-                        cut_step, lam_new = watch["cut_step"], watch["lam_cut"]
-                        # The merit penalty goes back with the point: raised by the rejected excursion's multipliers,
-                        # it held every later step to tiny lengths until the stall test gave up (the circle problem
-                        # from zero multipliers). Its merits stay in the stall window: dropping them measured 14 ->
-                        # 20 iterations on slivers of aspect 1e4.
-                        nu = watch["nu"]
-                        watch, watchdog_pause = None, _WATCHDOG
-                        if m:
-                            projector.update(J)
-                        if cut_step is None:
-                            saved_viol = float(np.abs(c).max(initial=0.0))
-                            cut_step = _restoration_step(problem, x, f, c, J, projector, noise, nu, m, stats) \
-                                if m and saved_viol > tol_constraint else None
-                            lam_new = lam
-                        if cut_step is None:
-                            stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
-                            break
-                        x_new, alpha = cut_step
-                        state = _evaluate(problem, x_new, m, stats, projector)
-            if not np.isfinite(state[1]):
-                # The merit was finite there but the derivatives are not (_evaluate): no Newton step can be
-                # taken from that point, so it is not taken (and the multiplier projector is never left with a
-                # factor of an earlier Jacobian).
-                stuck = f"the derivatives are not finite at the point accepted at iteration {it}"
-                break
-            lam_old = lam
-            x, f, g, H, c, J = state[:6]
-            if m:
-                # The multipliers of the full step are as valid an estimate as the damped ones; keep the better.
-                lam_damped = lam_old + alpha * (lam_new - lam_old)
-                lam = min((lam_damped, lam_new), key=lambda v: float(np.abs(g - J.T @ v).max(initial=0.0)))
-    except NUMERICAL_ERRORS as exc:
-        # A numerical failure mid-solve (an overflow, a factorisation of non-finite values that escaped the
-        # checks) ends the solve at its best iterate, with the statistics and history so far.
-        if best is None:
-            raise
-        stuck, success = None, False
-        message = f"stopped at iteration {stats.n_iterations} by a numerical error ({type(exc).__name__}: {exc})"
-        error, x, f, g, c, J, lam, viol, opt = best
-
-    if stuck is not None:
-        error, x, f, g, c, J, lam, viol, opt = best
-        message = stuck
-        if fallback and m and not stalled:  # a stall is where the augmented Lagrangian stalls too
-            return _hand_over(problem, x, lam, stuck, stats, spd, projector, t_start, tol_constraint,
-                              tol_optimality * scale / max(float(np.abs(g - J.T @ lam).max(initial=0.0)), 1e-300),
-                              max_iter, max_time, spd_backend, callback, warn, best, tol_optimality * scale)
-    elif not success and best[0] < max(float(np.abs(c).max(initial=0.0)) / tol_constraint,
-                                       float(np.abs(g - J.T @ lam).max(initial=0.0)) / (tol_optimality * scale)):
-        error, x, f, g, c, J, lam, viol, opt = best
-    viol = float(np.abs(c).max(initial=0.0))
-    opt = float(np.abs(g - J.T @ lam).max(initial=0.0)) if m else float(np.abs(g).max(initial=0.0))
-    stats.n_factorizations = spd.n_factorizations
-    stats.n_krylov_iterations = getattr(spd, "n_krylov_iterations", 0)
-    if not success:
-        message = _with_diagnosis(problem, x, message)
-        if warn:
-            warnings.warn(f"kkt_newton: {message} (max |c| = {viol:.2e}, max |grad L| = {opt:.2e})",
-                          ConvergenceWarning, stacklevel=2)
-    return SolverResult(x=x, fun=float(f), lam=lam if m else None, constraint_violation=viol,
-                        optimality=opt, success=success, message=message, stats=stats)
+    s = _KKTNewton(problem, x0, lam0, tol_constraint, tol_optimality, max_iter, max_factorizations, max_time,
+                   rho_ratio, max_shift_tries, spd_backend, spd, callback)  # the solve's options and state
+    s.run()
+    if s.settle(fallback):
+        return _hand_over(problem, s.x, s.lam, s.stuck, s.stats, s.spd, s.projector, s.t_start, tol_constraint,
+                          tol_optimality * s.scale / max(s.optimality(), 1e-300),
+                          max_iter, max_time, spd_backend, callback, warn, s.best, tol_optimality * s.scale)
+    viol, opt, message = s.report()
+    if not s.success and warn:
+        warnings.warn(f"kkt_newton: {message} (max |c| = {viol:.2e}, max |grad L| = {opt:.2e})",
+                      ConvergenceWarning, stacklevel=2)
+    return SolverResult(x=s.x, fun=float(s.f), lam=s.lam if s.m else None, constraint_violation=viol,
+                        optimality=opt, success=s.success, message=message, stats=s.stats)
 
 
 _EPS = np.finfo(np.float64).eps
@@ -367,6 +128,369 @@ _STALL_WINDOW = 8  # iterations without progress (beyond rounding) before the it
 _MAX_RECOVERY = 3  # larger shifts tried after a failed line search before other remedies
 _FULL_ORDERING_SIZE = 20000  # unknowns from which METIS orders every unknown rather than groups of them
 _WATCHDOG = 4  # full Newton steps allowed before the merit must have fallen below the saved point
+
+
+class _KKTNewton:
+    """One :func:`kkt_newton` solve: its options and its mutable state (the iterate ``x, f, g, H, c, J, lam``,
+    the l1 merit penalty ``nu``, the best iterate, the stall and watchdog state, how it ended), with the parts
+    of an iteration as methods. :meth:`run` iterates; :func:`kkt_newton` reports (or hands over) the outcome."""
+
+    def __init__(self, problem, x0, lam0, tol_constraint, tol_optimality, max_iter, max_factorizations, max_time,
+                 rho_ratio, max_shift_tries, spd_backend, spd, callback):
+        self.problem, self.callback = problem, callback
+        self.tol_constraint, self.tol_optimality = tol_constraint, tol_optimality
+        self.max_iter, self.max_time = max_iter, max_time
+        self.rho_ratio, self.max_shift_tries = rho_ratio, max_shift_tries
+        self.x = np.array(x0, dtype=np.float64)
+        self.stats = SolverStats()
+        if spd is None:
+            spd = SPDSolver(spd_backend)
+        spd.n_factorizations = 0  # this solve's count (a reused solver has counted earlier ones)
+        if hasattr(spd, "n_krylov_iterations"):
+            spd.n_krylov_iterations = 0  # an iterative KKT solver (nric.time_multigrid): this solve's count
+        self.stats.spd_backend = spd.backend
+        self.spd = spd
+        self.m = problem.m
+        self.t_start = time.perf_counter()
+        self.max_factorizations = 10 * max_iter if max_factorizations is None else int(max_factorizations)
+        self._start_point()
+        self._start_multipliers(lam0)
+        f, g, x = self.f, self.g, self.x
+        scale = max(float(np.abs(g).max(initial=0.0)), abs(f) / max(float(np.abs(x).max(initial=0.0)), 1e-300))
+        self.scale = scale if scale > 0 else 1.0
+        self.noise = _Noise(self.m, self.c)
+        self.system = None  # assembles H_L + shift I + rho J^T J
+        self.memory = _ShiftMemory()
+        self.nu = 0.0  # l1 merit penalty
+        self.best = None
+        self.merits = []  # merit function value at every iterate, for the stall test
+        # watchdog state (see maybe_watch) and iterations before it may start again
+        self.watch, self.watchdog_pause = None, 0
+        self.stalled = False
+        self.capped = False  # the factorisation cap ended an iteration
+        self.success, self.message, self.stuck = False, f"no convergence within {max_iter} iterations", None
+        self.viol = self.opt = None  # the KKT residuals of the current iterate
+        self.lam_new = None  # the multipliers of the step taken (of the last KKT solve, the restoration, ...)
+
+    def _start_point(self):
+        """``f, g, H, c, J`` at the start point (checked finite) and the multiplier projector for its ``J``."""
+        problem, x, m = self.problem, self.x, self.m
+        self.f, self.g, self.H = problem.objective(x, 2)
+        self.stats.n_function_evaluations += 1
+        self.stats.n_hessian_evaluations += 1
+        if not np.isfinite(self.f):
+            raise NRICError("kkt_newton: the objective is not finite at the start point x0")
+        if m:
+            c, J = problem.constraints(x, 1)
+            if not np.all(np.isfinite(c)):
+                raise NRICError("kkt_newton: the constraints are not finite at the start point x0")
+            if not np.all(np.isfinite(J.data)):
+                raise NRICError("kkt_newton: the constraint Jacobian is not finite at the start point x0")
+        else:
+            c, J = np.zeros(0), sp.csr_matrix((0, len(x)))
+        self.c, self.J = c, J
+        self.projector = _MultiplierProjector(self.spd.backend) if m else None
+        if m:
+            self.projector.update(J)
+
+    def _start_multipliers(self, lam0):
+        """``lam`` from ``lam0`` (see :func:`kkt_newton`)."""
+        m, c, J, g = self.m, self.c, self.J, self.g
+        if lam0 is None:
+            lam0 = getattr(self.problem, "start_multipliers", "least-squares")
+        if isinstance(lam0, str):
+            if lam0 not in ("least-squares", "zero", "auto"):
+                raise NRICError(f"kkt_newton: lam0 must be an array of shape ({m},), 'least-squares', 'zero' or "
+                                f"'auto', got {lam0!r}")
+            if lam0 == "auto":
+                lam0 = "least-squares" if float(np.abs(c).max(initial=0.0)) <= 1e4 * self.tol_constraint else "zero"
+            self.lam = self.projector.least_squares(J, g) if (m and lam0 == "least-squares") else np.zeros(m)
+        else:
+            self.lam = np.array(lam0, dtype=np.float64)
+            if self.lam.shape != (m,):
+                raise NRICError(f"kkt_newton: lam0 must have shape (m,) = ({m},), got {np.shape(lam0)}")
+
+    def factorizations(self):  # of the KKT matrix: what the cap limits and the result reports
+        return self.spd.n_factorizations
+
+    def optimality(self):
+        """``max |grad L|`` at the current iterate (with constraints)."""
+        return float(np.abs(self.g - self.J.T @ self.lam).max(initial=0.0))
+
+    def restore_best(self):
+        """Back to the best iterate seen."""
+        _, self.x, self.f, self.g, self.c, self.J, self.lam, self.viol, self.opt = self.best
+
+    def run(self):
+        """The Newton iteration, until it converges, reaches a cap or stops (``success``, ``message``, ``stuck``)."""
+        try:
+            for it in range(self.max_iter + 1):
+                if self.converged_or_stopped(it):
+                    break
+                self.stats.n_iterations += 1
+                if self.iterate(it):
+                    break
+        except NUMERICAL_ERRORS as exc:
+            # A numerical failure mid-solve (an overflow, a factorisation of non-finite values that escaped the
+            # checks) ends the solve at its best iterate, with the statistics and history so far.
+            if self.best is None:
+                raise
+            self.stuck, self.success = None, False
+            self.message = (f"stopped at iteration {self.stats.n_iterations} by a numerical error "
+                            f"({type(exc).__name__}: {exc})")
+            self.restore_best()
+
+    def converged_or_stopped(self, it):
+        """Record iterate ``it`` (history, callback, best) and test it: True where the iteration ends there
+        (converged, a cap, or stalled)."""
+        m, stats, g, J, lam, c = self.m, self.stats, self.g, self.J, self.lam, self.c
+        grad_L = g - J.T @ lam if m else g
+        self.viol = viol = float(np.abs(c).max(initial=0.0))
+        self.opt = opt = float(np.abs(grad_L).max(initial=0.0))
+        stats.history.append({"iteration": it, "f": float(self.f), "violation": viol, "optimality": opt,
+                              "time": time.perf_counter() - self.t_start})
+        if self.callback is not None:
+            self.callback(it, self.x, stats.history[-1])
+        error = max(viol / self.tol_constraint, opt / (self.tol_optimality * self.scale))
+        if self.best is None or error < self.best[0]:
+            self.best = (error, self.x, self.f, g, c, J, lam, viol, opt)
+        if error <= 1.0:
+            self.success, self.message = True, f"converged in {it} iterations"
+            return True
+        self.merits.append(self.f + self.nu * float(np.abs(c).sum()))
+        if it == self.max_iter:
+            return True
+        if self.factorizations() >= self.max_factorizations:
+            self.message = f"factorisation limit of {self.max_factorizations} reached after {it} iterations"
+            return True
+        if self.max_time is not None and time.perf_counter() - self.t_start > self.max_time:
+            self.message = f"time limit of {self.max_time:g} s reached after {it} iterations"
+            return True
+        if self.watch is None and _stalled(self.merits, self.noise.merit(self.f, self.nu),
+                                           [h["violation"] for h in stats.history],
+                                           [h["optimality"] for h in stats.history]):
+            self.stall_verdict(it)
+            return True
+        return False
+
+    def stall_verdict(self, it):
+        """The iteration stalled: converged if the best iterate is within 100 times the precision floor (then
+        back to it), else stuck above the floor."""
+        _, x_b, _, g_b, c_b, J_b, lam_b, viol_b, opt_b = self.best
+        viol_floor, opt_floor = _precision_floor(self.problem, x_b, lam_b, g_b, c_b, J_b, self.m, self.stats)
+        if viol_b <= max(self.tol_constraint, 100 * viol_floor) and opt_b <= max(self.tol_optimality * self.scale,
+                                                                                 100 * opt_floor):
+            self.success = True
+            self.message = (f"converged to the precision floor in {it} iterations (max |c| = {viol_b:.2e}, "
+                            f"max |grad L| = {opt_b:.2e}; rounding alone moves them by {viol_floor:.1e} and "
+                            f"{opt_floor:.1e})")
+            self.restore_best()
+        else:
+            self.stuck = (f"no progress for {_STALL_WINDOW} iterations above the precision floor "
+                          f"(rounding level {viol_floor:.1e} for |c|, {opt_floor:.1e} for |grad L|)")
+            self.stalled = True
+
+    def iterate(self, it):
+        """One Newton iteration from the current iterate: True where the solve stops there (``message`` or
+        ``stuck`` says why)."""
+        m = self.m
+        HC, Jm = self.prepare_system()
+        accepted, newton, factor = self.newton_attempts(HC, Jm)
+        accepted = self.maybe_watch(accepted, newton)
+        self.watchdog_pause = max(self.watchdog_pause - 1, 0)
+        if accepted is None and m and self.viol > self.tol_constraint:
+            accepted = _restoration_step(self.problem, self.x, self.f, self.c, self.J, self.projector, self.noise,
+                                         self.nu, m, self.stats)
+            if accepted is not None:
+                self.lam_new = self.lam
+        if accepted is None and self.capped:
+            self.message = f"factorisation limit of {self.max_factorizations} reached after {it} iterations"
+            return True
+        if accepted is None:
+            if factor is None:
+                self.stuck = "the KKT matrix could not be made positive definite on the constraint null space"
+            else:
+                self.stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
+            return True
+        x_new, alpha = accepted
+        state = _evaluate(self.problem, x_new, m, self.stats, self.projector)
+        if self.watch is not None:
+            judged = self.judge_watchdog(it, state, alpha)
+            if judged is None:
+                return True
+            state, alpha = judged
+        if not np.isfinite(state[1]):
+            # The merit was finite there but the derivatives are not (_evaluate): no Newton step can be
+            # taken from that point, so it is not taken (and the multiplier projector is never left with a
+            # factor of an earlier Jacobian).
+            self.stuck = f"the derivatives are not finite at the point accepted at iteration {it}"
+            return True
+        self.take(state, alpha)
+        return False
+
+    def prepare_system(self):
+        """The Hessian of the constraint term at the current iterate and the augmented system for it (a new one
+        and the KKT ordering where the pattern changed); ``(HC, Jm)``, None without constraints."""
+        # The Hessian of L takes the multipliers of the last KKT solve as they are. Along exactly redundant
+        # constraints (six per shape on closed surfaces) they are pinned to the minimum-norm values by the
+        # solve's Tikhonov anchor; elsewhere, also along nearly redundant combinations, they are what the KKT
+        # system determines. Projecting them to damped minimum-norm values instead made the Hessian
+        # inexact there: finger K = 4 took 12 instead of 9 iterations, a 5186-vertex capsule 5 instead of 4.
+        m, H = self.m, self.H
+        HC = self.problem.constraint_hessian(self.x, self.lam) if m else None
+        Jm = self.J if m else None
+        if self.system is None or not self.system.matches(H, HC, Jm):
+            self.system = _AugmentedSystem(H, HC, Jm)
+            if self.spd.ordering is None:
+                analyse_kkt(self.problem, H, HC, Jm, self.spd, analyse=False)
+        self.system.new_iterate(Jm)
+        return HC, Jm
+
+    def newton_attempts(self, HC, Jm):
+        """The Newton step, then up to ``_MAX_RECOVERY`` more strongly shifted ones, each with the merit line
+        search (none while the watchdog runs full steps): ``(accepted, newton, factor)`` with ``accepted`` the
+        ``(x_new, alpha)`` found or None, ``newton`` ``(x + dx, lam+, merit slope)`` of the unshifted attempt or
+        None, ``factor`` that of the last attempt (None where it failed). Raises ``nu`` as the multipliers ask."""
+        m, x, f, g, c, J, lam = self.m, self.x, self.f, self.g, self.c, self.J, self.lam
+        scale, projector, stats = self.scale, self.projector, self.stats
+        accepted, newton = None, None
+        for attempt in range(1 + _MAX_RECOVERY):
+            # attempt 0: the Newton step; later attempts: a larger shift (shorter, more gradient-like steps,
+            # as a shrinking trust region would give) after a failed line search.
+            factor, shift, rho = _factorize_with_shift(self.system, self.H, HC, Jm, self.rho_ratio, self.memory,
+                                                       self.spd, stats, self.max_shift_tries, escalate=attempt,
+                                                       max_factorizations=self.max_factorizations)
+            if factor is None:
+                if self.factorizations() >= self.max_factorizations:
+                    self.capped = True
+                break
+            rtol = min(1e-3, max(self.viol, self.opt / scale) ** 2.0) if m else 0.0
+            try:
+                dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam, stats=stats, rtol=rtol,
+                                         residual_floor=0.1 * self.tol_constraint,
+                                         anchor=projector.project(J, lam) if m else None)
+            except NotPositiveDefiniteError:
+                # An iterative solver (nric.time_multigrid) met p^T M p <= 0: M is not positive definite
+                # although its factorisation (of blocks) succeeded. That is a failed inertia test, as a
+                # failed Cholesky is; the next attempt asks for a larger shift. (A direct factor never
+                # raises here.)
+                factor = None
+                continue
+            self.lam_new = lam_new
+            # l1 merit: penalty above the multipliers' size makes dx a descent direction.
+            lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
+            self.nu = nu = max(self.nu, 1.1 * lam_size + 1e-8)
+            if attempt == 0:
+                newton = (x + dx, lam_new, float(g @ dx) - nu * float(np.abs(c).sum()))
+                if self.watch is not None:  # watchdog: full Newton steps, judged against the saved point later
+                    accepted = (newton[0], 1.0)
+                    break
+            accepted = _line_search(self.problem, x, f, g, c, J, dx, nu, self.noise, m, stats, factor, rho)
+            if accepted is not None:
+                break
+            if self.factorizations() >= self.max_factorizations:
+                break
+        return accepted, newton, factor
+
+    def maybe_watch(self, accepted, newton):
+        """Start the watchdog where the merit rejected or cut the Newton step (see below); the step to take."""
+        if self.watch is None and self.m and self.watchdog_pause == 0 and newton is not None and (
+                accepted is None or accepted[1] < 1.0):
+            # The merit function rejected or cut the Newton step. Near a solution that is often the Maratos
+            # effect (or a merit too coarse for the step), not a bad step: take it anyway and check within
+            # _WATCHDOG steps that the merit has fallen below the saved point's; otherwise return there and
+            # take the cut step (Chamberlain, Powell, Lemarechal, Pedersen 1982). Seen membrane-dominated:
+            # step lengths of 2e-4 for 20 iterations, where full steps converge in four.
+            f, c = self.f, self.c
+            self.watch = {"state": (self.x, f, self.g, self.H, c, self.J, self.lam), "cut_step": accepted,
+                          "lam_cut": self.lam_new, "nu": self.nu, "f0": f, "c1": float(np.abs(c).sum()),
+                          "slope": newton[2], "left": _WATCHDOG, "residuals": (self.viol, self.opt)}
+            accepted = (newton[0], 1.0)
+            self.lam_new = newton[1]
+        elif self.watch is not None and newton is not None and accepted is not None:
+            self.lam_new = newton[1]
+        return accepted
+
+    def judge_watchdog(self, it, state, alpha):
+        """While the watchdog runs: end it where the detour paid off, or after ``_WATCHDOG`` steps (or at a
+        non-finite point) go back to the saved point and take the cut step. ``(state, alpha)`` of the point
+        to take, or None where the solve is stuck."""
+        watch, nu = self.watch, self.nu
+        phi_new = state[1] + nu * float(np.abs(state[4]).sum()) if np.isfinite(state[1]) else np.inf
+        phi_saved = watch["f0"] + nu * watch["c1"]
+        if np.isfinite(phi_new):
+            (v_new, o_new), (v_old, o_old) = _kkt_residuals(state, self.m, self.lam_new), watch["residuals"]
+            improved = v_new <= v_old and o_new <= o_old
+        else:
+            improved = False
+        if phi_new <= phi_saved + 1e-4 * watch["slope"] + self.noise.merit(watch["f0"], nu) or improved:
+            self.watch = None  # the detour paid off: a lower merit, or both KKT residuals below the saved ones
+        else:
+            watch["left"] -= 1
+            if watch["left"] <= 0 or not np.isfinite(phi_new):
+                return self.watchdog_return(it)
+        return state, alpha
+
+    def watchdog_return(self, it):
+        """Back to the watchdog's saved point, and the cut step (or a restoration step) from there: ``(state,
+        alpha)``, or None where there is none (``stuck``)."""
+        m, watch = self.m, self.watch
+        self.x, self.f, self.g, self.H, self.c, self.J, self.lam = watch["state"]
+        cut_step, self.lam_new = watch["cut_step"], watch["lam_cut"]
+        # The merit penalty goes back with the point: raised by the rejected excursion's multipliers,
+        # it held every later step to tiny lengths until the stall test gave up (the circle problem
+        # from zero multipliers). Its merits stay in the stall window: dropping them measured 14 ->
+        # 20 iterations on slivers of aspect 1e4.
+        self.nu = watch["nu"]
+        self.watch, self.watchdog_pause = None, _WATCHDOG
+        if m:
+            self.projector.update(self.J)
+        if cut_step is None:
+            saved_viol = float(np.abs(self.c).max(initial=0.0))
+            cut_step = _restoration_step(self.problem, self.x, self.f, self.c, self.J, self.projector, self.noise,
+                                         self.nu, m, self.stats) \
+                if m and saved_viol > self.tol_constraint else None
+            self.lam_new = self.lam
+        if cut_step is None:
+            self.stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
+            return None
+        x_new, alpha = cut_step
+        return _evaluate(self.problem, x_new, m, self.stats, self.projector), alpha
+
+    def take(self, state, alpha):
+        """Move to the evaluated ``state`` reached with step length ``alpha``, with the better multipliers."""
+        lam_old = self.lam
+        self.x, self.f, self.g, self.H, self.c, self.J = state[:6]
+        if self.m:
+            # The multipliers of the full step are as valid an estimate as the damped ones; keep the better.
+            g, J, lam_new = self.g, self.J, self.lam_new
+            lam_damped = lam_old + alpha * (lam_new - lam_old)
+            self.lam = min((lam_damped, lam_new), key=lambda v: float(np.abs(g - J.T @ v).max(initial=0.0)))
+
+    def settle(self, fallback):
+        """After :meth:`run`: back to the best iterate where the solve is stuck, or where it failed and the best
+        iterate's KKT error is below the last one's. True where a stuck solve goes on with the augmented
+        Lagrangian method (``fallback``)."""
+        if self.stuck is not None:
+            self.restore_best()
+            self.message = self.stuck
+            # A stall is where the augmented Lagrangian stalls too.
+            return bool(fallback and self.m and not self.stalled)
+        if not self.success and self.best[0] < max(float(np.abs(self.c).max(initial=0.0)) / self.tol_constraint,
+                                                   self.optimality() / (self.tol_optimality * self.scale)):
+            self.restore_best()
+        return False
+
+    def report(self):
+        """``(max |c|, max |grad L|, message)`` of the outcome; the statistics' counters of the KKT solver."""
+        viol = float(np.abs(self.c).max(initial=0.0))
+        opt = self.optimality() if self.m else float(np.abs(self.g).max(initial=0.0))
+        self.stats.n_factorizations = self.spd.n_factorizations
+        self.stats.n_krylov_iterations = getattr(self.spd, "n_krylov_iterations", 0)
+        message = self.message
+        if not self.success:
+            message = _with_diagnosis(self.problem, self.x, message)
+        return viol, opt, message
 
 
 def analyse_kkt(problem, H, HC, J, spd: SPDSolver, analyse: bool = True) -> SPDSolver:
