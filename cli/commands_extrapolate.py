@@ -18,7 +18,7 @@ import time
 import warnings
 from pathlib import Path
 
-from .main import UserError, add_command, configure_torch_threads
+from .main import UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads
 
 log = logging.getLogger("nric.cli")
 
@@ -44,26 +44,16 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--steps", "-K", "-N", dest="steps", type=int, required=True,
                    help="number of steps N (N + 1 frames, A and A1 included)")
     p.add_argument("--out", "-o", dest="out", type=Path, required=True, help="output folder")
-    weight = p.add_mutually_exclusive_group()
-    weight.add_argument("--bending-weight", type=float, default=None,
-                        help="weight of the bending energy (default: the paper's 1e-3 for meshes of about unit "
-                             "size, mean bounding-box diagonal of A and A1 0.25 to 8; scaled with the squared size "
-                             "otherwise); to continue a geodesic of 'nric interpolate', give the weight of its "
-                             "report (settings.bending_weight)")
-    weight.add_argument("--bending-ratio", type=float, default=None,
-                        help="the bending weight in scale-free form: bending weight / mean edge length of A^2")
-    p.add_argument("--mu", type=float, default=1.0, help="membrane shear modulus mu (1)")
-    p.add_argument("--lambda", dest="lam", type=float, default=1.0, help="membrane bulk modulus lambda (1)")
+    add_energy_arguments(p, size_of="mean bounding-box diagonal of A and A1", ratio_of="mean edge length of A",
+                         weight_note="; to continue a geodesic of 'nric interpolate', give the weight of its "
+                                     "report (settings.bending_weight)")
     p.add_argument("--tol", type=float, default=1e-10,
                    help="per step: Euler-Lagrange residual relative to the step's gradient scale (1e-10); every "
                         "step then goes on to the precision floor")
     p.add_argument("--tol-constraint", type=float, default=1e-11,
                    help="per step: max |G| of the integrability conditions (1e-11)")
     p.add_argument("--max-iter", type=int, default=30, help="Newton iterations per step at most (30)")
-    p.add_argument("--degenerate-tol", type=float, default=None,
-                   help="refuse faces whose smallest height is at most this times the magnitude of their "
-                        "coordinates (default: 4 units in the last place of the file's precision; 0: only "
-                        "exactly collinear faces)")
+    add_degenerate_tol_argument(p)
     p.add_argument("--format", choices=("ply", "obj"), default="ply", help="frame file format (ply)")
     p.add_argument("--report", type=Path, default=None, help="report file (default DIR/report.json)")
     p.add_argument("--force", action="store_true",

@@ -19,7 +19,7 @@ import time
 import warnings
 from pathlib import Path
 
-from .main import UserError, add_command, configure_torch_threads
+from .main import UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads
 
 log = logging.getLogger("nric.cli")
 
@@ -53,23 +53,13 @@ def add_parsers(subparsers) -> None:
                         "direct for now)")
     p.add_argument("--start", choices=("linear", "half", "least-squares"), default="linear",
                    help="initial path for the geodesic solver (default: linear NRIC blend)")
-    weight = p.add_mutually_exclusive_group()
-    weight.add_argument("--bending-weight", type=float, default=None,
-                        help="weight of the bending energy (default: the paper's 1e-3 for meshes of about unit "
-                             "size, bounding-box diagonal 0.25 to 8; scaled with the squared size otherwise, so "
-                             "units do not change the result)")
-    weight.add_argument("--bending-ratio", type=float, default=None,
-                        help="the bending weight in scale-free form: bending weight / mean edge length^2 "
-                             "(about 0.01 to 1 for the paper's examples)")
-    p.add_argument("--mu", type=float, default=1.0, help="membrane shear modulus mu (1)")
-    p.add_argument("--lambda", dest="lam", type=float, default=1.0, help="membrane bulk modulus lambda (1)")
+    add_energy_arguments(p, size_of="bounding-box diagonal", ratio_of="mean edge length",
+                         weight_note=", so units do not change the result",
+                         ratio_note=" (about 0.01 to 1 for the paper's examples)")
     p.add_argument("--tol", type=float, default=None, help="optimality tolerance, relative to the start")
     p.add_argument("--max-iter", type=int, default=None, help="iteration limit of the solver")
     p.add_argument("--max-time", type=float, default=None, help="wall-clock limit of the solver in seconds")
-    p.add_argument("--degenerate-tol", type=float, default=None,
-                   help="refuse faces whose smallest height is at most this times the magnitude of their "
-                        "coordinates (default: 4 units in the last place of the file's precision; 0: only "
-                        "exactly collinear faces)")
+    add_degenerate_tol_argument(p)
     p.add_argument("--start-from", type=Path, default=None, metavar="DIR",
                    help="start from the frames of an earlier run (those DIR/report.json lists, else "
                         "DIR/frame_N.ply or .obj; K + 1 of them): a converged path restarts in 0-1 iterations")

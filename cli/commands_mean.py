@@ -14,7 +14,7 @@ import re
 import warnings
 from pathlib import Path
 
-from .main import UserError, add_command, configure_torch_threads
+from .main import UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads
 
 log = logging.getLogger("nric.cli")
 
@@ -41,16 +41,8 @@ def add_parsers(subparsers) -> None:
                    help="mean mesh to write (.ply, .obj or .off)")
     p.add_argument("--weights", type=float, nargs="+", default=None, metavar="W",
                    help="one weight per input, used as given (finite, >= 0, at least one > 0; default 1/n each)")
-    weight = p.add_mutually_exclusive_group()
-    weight.add_argument("--bending-weight", type=float, default=None,
-                        help="weight of the bending energy (default: the paper's 1e-3 for meshes of about unit "
-                             "size, mean bounding-box diagonal of the inputs 0.25 to 8; scaled with the squared "
-                             "size otherwise)")
-    weight.add_argument("--bending-ratio", type=float, default=None,
-                        help="the bending weight in scale-free form: bending weight / (mean edge length of the "
-                             "inputs)^2")
-    p.add_argument("--mu", type=float, default=1.0, help="membrane shear modulus mu (1)")
-    p.add_argument("--lambda", dest="lam", type=float, default=1.0, help="membrane bulk modulus lambda (1)")
+    add_energy_arguments(p, size_of="mean bounding-box diagonal of the inputs",
+                         ratio_of="(mean edge length of the inputs)")
     p.add_argument("--tol", type=float, default=None, help="optimality tolerance, relative to the start")
     p.add_argument("--max-iter", type=int, default=None, help="iteration limit of the solver")
     p.add_argument("--max-time", type=float, default=None, help="wall-clock limit of the solver in seconds")
@@ -61,9 +53,7 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--placement", default="inputs", metavar="inputs|INDEX",
                    help="rigid placement of the mean: 'inputs' (best fit to all inputs as placed, weighted; "
                         "default) or the index of an input (0-based) to lie on")
-    p.add_argument("--degenerate-tol", type=float, default=None,
-                   help="refuse faces whose smallest height is at most this times the magnitude of their "
-                        "coordinates (default: 4 units in the last place of the file's precision)")
+    add_degenerate_tol_argument(p)
     p.add_argument("--report", type=Path, default=None, help="report file (default: MEAN with suffix .json)")
     p.add_argument("--force", action="store_true", help="replace existing output files (never an input)")
     p.add_argument("--no-progress", action="store_true", help="no progress display on stderr")

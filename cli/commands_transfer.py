@@ -17,7 +17,7 @@ import tempfile
 import warnings
 from pathlib import Path
 
-from .main import UserError, add_command, configure_torch_threads
+from .main import UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads
 
 log = logging.getLogger("nric.cli")
 
@@ -39,20 +39,10 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--steps", "-K", dest="steps", type=int, required=True,
                    help="steps K of the geodesics A -> B and A -> C and of the shot path C -> D")
     p.add_argument("--out", "-o", dest="out", type=Path, required=True, help="result D (.ply, .obj or .off)")
-    weight = p.add_mutually_exclusive_group()
-    weight.add_argument("--bending-weight", type=float, default=None,
-                        help="weight of the bending energy (default: the paper's 1e-3 for meshes of about unit "
-                             "size, mean bounding-box diagonal of A and B 0.25 to 8; scaled with the squared size "
-                             "otherwise)")
-    weight.add_argument("--bending-ratio", type=float, default=None,
-                        help="the bending weight in scale-free form: bending weight / mean edge length of A^2")
-    p.add_argument("--mu", type=float, default=1.0, help="membrane shear modulus mu (1)")
-    p.add_argument("--lambda", dest="lam", type=float, default=1.0, help="membrane bulk modulus lambda (1)")
+    add_energy_arguments(p, size_of="mean bounding-box diagonal of A and B", ratio_of="mean edge length of A")
     p.add_argument("--tol", type=float, default=None, help="optimality tolerance of the geodesic solves")
     p.add_argument("--max-iter", type=int, default=None, help="iteration limit of the geodesic solves")
-    p.add_argument("--degenerate-tol", type=float, default=None,
-                   help="refuse faces whose smallest height is at most this times the magnitude of their "
-                        "coordinates (default: 4 units in the last place of the file's precision)")
+    add_degenerate_tol_argument(p)
     p.add_argument("--path", dest="path_dir", type=Path, default=None, metavar="DIR",
                    help="also write the shot path C .. D as DIR/frame_000.ply ... (K + 1 frames)")
     p.add_argument("--report", type=Path, default=None, help="report file (default: D with suffix .json)")

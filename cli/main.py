@@ -29,6 +29,8 @@ __all__ = [
     "UserError",
     "ArgumentParser",
     "add_command",
+    "add_degenerate_tol_argument",
+    "add_energy_arguments",
     "build_parser",
     "configure_torch_threads",
     "is_user_error",
@@ -88,6 +90,27 @@ def _logging_flags() -> argparse.ArgumentParser:
 
 
 LOGGING_FLAGS = _logging_flags()  # parent parser with -v/-q, for every command's own parser
+
+
+def add_energy_arguments(p, *, size_of: str, ratio_of: str, weight_note: str = "", ratio_note: str = "") -> None:
+    """``--bending-weight`` | ``--bending-ratio``, ``--mu``, ``--lambda``: the shell energy, as every command that
+    solves takes it (``size_of``, ``ratio_of``: the shapes the default weight and the ratio are taken from)."""
+    weight = p.add_mutually_exclusive_group()
+    weight.add_argument("--bending-weight", type=float, default=None,
+                        help=f"weight of the bending energy (default: the paper's 1e-3 for meshes of about unit "
+                             f"size, {size_of} 0.25 to 8; scaled with the squared size otherwise{weight_note})")
+    weight.add_argument("--bending-ratio", type=float, default=None,
+                        help=f"the bending weight in scale-free form: bending weight / {ratio_of}^2{ratio_note}")
+    p.add_argument("--mu", type=float, default=1.0, help="membrane shear modulus mu (1)")
+    p.add_argument("--lambda", dest="lam", type=float, default=1.0, help="membrane bulk modulus lambda (1)")
+
+
+def add_degenerate_tol_argument(p) -> None:
+    """``--degenerate-tol``, the threshold of :func:`nric.io.load_mesh` for degenerate faces."""
+    p.add_argument("--degenerate-tol", type=float, default=None,
+                   help="refuse faces whose smallest height is at most this times the magnitude of their "
+                        "coordinates (default: 4 units in the last place of the file's precision; 0: only "
+                        "exactly collinear faces)")
 
 
 def add_command(subparsers, name: str, handler, *, help: str, description: str | None = None,
