@@ -148,6 +148,22 @@ def _check_number(name: str, value) -> None:
         raise NRICError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
+def _given(bending_weight, bending_ratio_):
+    """The checked ``(bending_weight, bending_ratio)``, at most one of them not None: floats, or tensors kept as
+    tensors (a ratio as a 0-d one)."""
+    if bending_weight is not None and bending_ratio_ is not None:
+        raise NRICError("give bending_weight or bending_ratio, not both "
+                         f"(got bending_weight={bending_weight!r}, bending_ratio={bending_ratio_!r})")
+    for name, value in (("bending_weight", bending_weight), ("bending_ratio", bending_ratio_)):
+        if value is not None:
+            _check_number(name, value)
+    if bending_weight is not None:
+        return (bending_weight if _torch_of(bending_weight) else float(bending_weight)), None
+    if bending_ratio_ is not None:
+        return None, (bending_ratio_.reshape(()) if _torch_of(bending_ratio_) else float(bending_ratio_))
+    return None, None
+
+
 def resolve_bending_weight(A, B, edges, bending_weight=None, bending_ratio_=None):
     """``(bending_weight, how)``: the weight given, the one of a given bending ratio, or the default.
 
@@ -173,16 +189,10 @@ def resolve_bending_weight(A, B, edges, bending_weight=None, bending_ratio_=None
     NRICError (a ValueError)
         Both given, or a negative or non-finite value.
     """
-    if bending_weight is not None and bending_ratio_ is not None:
-        raise NRICError("give bending_weight or bending_ratio, not both "
-                         f"(got bending_weight={bending_weight!r}, bending_ratio={bending_ratio_!r})")
-    for name, value in (("bending_weight", bending_weight), ("bending_ratio", bending_ratio_)):
-        if value is not None:
-            _check_number(name, value)
+    bending_weight, ratio = _given(bending_weight, bending_ratio_)
     if bending_weight is not None:
-        return (bending_weight if _torch_of(bending_weight) else float(bending_weight)), "given"
-    if bending_ratio_ is not None:
-        ratio = bending_ratio_.reshape(()) if _torch_of(bending_ratio_) else float(bending_ratio_)
+        return bending_weight, "given"
+    if ratio is not None:
         return ratio * mean_edge_length(A, edges) ** 2, "from bending_ratio"
     return default_bending_weight(A, B), "default"
 
@@ -222,16 +232,10 @@ def resolve_shapes_bending_weight(shapes, edges, bending_weight=None, bending_ra
     shapes = list(shapes)
     if not shapes:
         raise NRICError("resolve_shapes_bending_weight: expected at least one shape, got none")
-    if bending_weight is not None and bending_ratio_ is not None:
-        raise NRICError("give bending_weight or bending_ratio, not both "
-                         f"(got bending_weight={bending_weight!r}, bending_ratio={bending_ratio_!r})")
-    for name, value in (("bending_weight", bending_weight), ("bending_ratio", bending_ratio_)):
-        if value is not None:
-            _check_number(name, value)
+    bending_weight, ratio = _given(bending_weight, bending_ratio_)
     if bending_weight is not None:
-        return (bending_weight if _torch_of(bending_weight) else float(bending_weight)), "given"
-    if bending_ratio_ is not None:
-        ratio = bending_ratio_.reshape(()) if _torch_of(bending_ratio_) else float(bending_ratio_)
+        return bending_weight, "given"
+    if ratio is not None:
         return ratio * _mean_of([mean_edge_length(S, edges) for S in shapes]) ** 2, "from bending_ratio"
     return _weight_of_size(_mean_of([bounding_box_diagonal(S) for S in shapes])), "default"
 
