@@ -18,7 +18,8 @@ import time
 import warnings
 from pathlib import Path
 
-from .main import UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads
+from .main import (UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads,
+                   log_warnings)
 
 log = logging.getLogger("nric.cli")
 
@@ -102,7 +103,7 @@ def handle_extrapolate(args) -> int:
     if args.degenerate_tol is not None and not (math.isfinite(args.degenerate_tol) and args.degenerate_tol >= 0):
         raise UserError(f"--degenerate-tol must be a finite number >= 0, got {args.degenerate_tol}")
     from nric.calculus import check_extrapolate_options
-    from nric.errors import ConvergenceWarning, NRICError
+    from nric.errors import NRICError
 
     from .commands_interpolate import _check_output_folder, replace_folder
 
@@ -132,9 +133,7 @@ def handle_extrapolate(args) -> int:
         raise UserError(_flag_message(str(exc))) from None
     finally:
         progress.close()
-    for w in caught:  # the failure is reported below; other warnings go to the log
-        if not issubclass(w.category, ConvergenceWarning):
-            log.warning("%s", w.message)
+    log_warnings(caught)  # the failure is reported below
 
     report = result.report()
     report["inputs"] = [str(p) for p in inputs]

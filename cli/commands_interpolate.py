@@ -19,7 +19,8 @@ import time
 import warnings
 from pathlib import Path
 
-from .main import UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads
+from .main import (UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads,
+                   log_warnings)
 
 log = logging.getLogger("nric.cli")
 
@@ -234,7 +235,6 @@ def handle_interpolate(args) -> int:
     _check_output_folder(args.out, inputs, args.force)
     configure_torch_threads()
 
-    from nric.errors import ConvergenceWarning
     from nric.geodesic import interpolate
     from nric.io import atomic_write, check_output_path, load_meshes, save_mesh
 
@@ -262,9 +262,7 @@ def handle_interpolate(args) -> int:
         raise UserError(message) from None
     finally:
         progress.close()
-    for w in caught:  # the failure is reported below; other warnings go to the log
-        if not issubclass(w.category, ConvergenceWarning):
-            log.warning("%s", w.message)
+    log_warnings(caught)  # the failure is reported below
 
     report = result.report()
     report["inputs"] = [str(args.mesh_a), str(args.mesh_b)]
@@ -276,9 +274,7 @@ def handle_interpolate(args) -> int:
             warnings.simplefilter("always")
             resampled = ShapeSpace(F_a, mu=args.mu, lam=args.lam).resample(
                 result, args.frames, mode=args.resample or "exact", error=args.resample_error)
-        for w in caught:
-            if not issubclass(w.category, ConvergenceWarning):
-                log.warning("%s", w.message)
+        log_warnings(caught)
         frames = resampled.vertices
         report["resample"] = resampled.report()
     digits = max(3, len(str(len(frames) - 1)))

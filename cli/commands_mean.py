@@ -14,7 +14,8 @@ import re
 import warnings
 from pathlib import Path
 
-from .main import UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads
+from .main import (UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads,
+                   log_warnings)
 
 log = logging.getLogger("nric.cli")
 
@@ -79,7 +80,7 @@ def _placement(text: str):
 def handle_mean(args) -> int:
     if args.degenerate_tol is not None and not (math.isfinite(args.degenerate_tol) and args.degenerate_tol >= 0):
         raise UserError(f"--degenerate-tol must be a finite number >= 0, got {args.degenerate_tol}")
-    from nric.errors import ConvergenceWarning, NRICError
+    from nric.errors import NRICError
     from nric.mean import check_mean_options
 
     options = {"start": args.start, "placement": _placement(args.placement), "bending_weight": args.bending_weight,
@@ -116,9 +117,7 @@ def handle_mean(args) -> int:
             result = ShapeSpace(F).mean(meshes, args.weights, progress=progress, **options)
     finally:
         progress.close()
-    for w in caught:  # the failure is reported below; other warnings go to the log
-        if not issubclass(w.category, ConvergenceWarning):
-            log.warning("%s", w.message)
+    log_warnings(caught)  # the failure is reported below
 
     report = result.report()
     report["inputs"] = [str(p) for p in inputs]

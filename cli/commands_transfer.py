@@ -17,7 +17,8 @@ import tempfile
 import warnings
 from pathlib import Path
 
-from .main import UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads
+from .main import (UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads,
+                   log_warnings)
 
 log = logging.getLogger("nric.cli")
 
@@ -54,7 +55,7 @@ def handle_transfer(args) -> int:
         raise UserError(f"--steps must be between 1 and 10000, got {args.steps}")
     if args.degenerate_tol is not None and not (math.isfinite(args.degenerate_tol) and args.degenerate_tol >= 0):
         raise UserError(f"--degenerate-tol must be a finite number >= 0, got {args.degenerate_tol}")
-    from nric.errors import ConvergenceWarning, NRICError
+    from nric.errors import NRICError
     from nric.space import check_interpolate_options
 
     from .commands_interpolate import _check_output_folder, flag_message, replace_folder
@@ -91,9 +92,7 @@ def handle_transfer(args) -> int:
             result = ShapeSpace(F, mu=args.mu, lam=args.lam).transfer(A, B, C, args.steps, **options)
     except NRICError as exc:  # what only the meshes rule out (a mesh that is not simply connected)
         raise UserError(flag_message(str(exc))) from None
-    for w in caught:  # the failure is reported below; other warnings go to the log
-        if not issubclass(w.category, ConvergenceWarning):
-            log.warning("%s", w.message)
+    log_warnings(caught)  # the failure is reported below
 
     report = result.report()
     report["inputs"] = [str(p) for p in inputs]

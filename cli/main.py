@@ -31,6 +31,7 @@ __all__ = [
     "add_command",
     "add_degenerate_tol_argument",
     "add_energy_arguments",
+    "log_warnings",
     "build_parser",
     "configure_torch_threads",
     "is_user_error",
@@ -90,6 +91,16 @@ def _logging_flags() -> argparse.ArgumentParser:
 
 
 LOGGING_FLAGS = _logging_flags()  # parent parser with -v/-q, for every command's own parser
+
+
+def log_warnings(caught) -> None:
+    """Log the warnings recorded around a library call, except ConvergenceWarnings: a command reports a solver's
+    failure itself, in its closing line."""
+    from nric.errors import ConvergenceWarning
+
+    for w in caught:
+        if not issubclass(w.category, ConvergenceWarning):
+            log.warning("%s", w.message)
 
 
 def add_energy_arguments(p, *, size_of: str, ratio_of: str, weight_note: str = "", ratio_note: str = "") -> None:
