@@ -1,0 +1,90 @@
+"""The memory budget: how much a solve may use, and what the machine (or its container) offers.
+
+One budget serves the solver's choice of linear solver (a whole-path factor that would not fit is not attempted),
+``nric interpolate --max-memory`` and the per-worker limit of ``nric batch``. The default is a safe fraction of
+what is available *now*, so a solve never swaps or meets the out-of-memory killer.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+__all__ = ["DEFAULT_FRACTION", "MemoryBudgetError", "available_memory_bytes", "memory_budget_bytes",
+           "total_memory_bytes"]
+
+# Of the memory available when the solve starts: the rest is for the interpreter, the libraries (about 0.3 GB)
+# and other processes' growth.
+DEFAULT_FRACTION = 0.8
+
+
+class MemoryBudgetError(MemoryError):
+    """No method fits the memory budget. Raised before the allocation, with what was needed and what was allowed."""
+
+
+def _cgroup_limit() -> int | None:
+    """The container's memory limit (cgroup v2, then v1), or None where there is none."""
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            with open(path) as fh:
+                text = fh.read().strip()
+        except OSError:
+            continue
+        if text.isdigit() and int(text) < 1 << 60:  # cgroup v1 writes a huge number for "no limit"
+            return int(text)
+    return None
+
+
+def _cgroup_usage() -> int | None:
+    for path in ("/sys/fs/cgroup/memory.current", "/sys/fs/cgroup/memory/memory.usage_in_bytes"):
+        try:
+            with open(path) as fh:
+                return int(fh.read().strip())
+        except (OSError, ValueError):
+            continue
+    return None
+
+
+def total_memory_bytes() -> int:
+    """Physical memory, or the container's limit where that is lower."""
+    total = None
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):  # not POSIX
+        pass
+    limit = _cgroup_limit()
+    candidates = [v for v in (total, limit) if v]
+    return min(candidates) if candidates else 8 << 30
+
+
+def available_memory_bytes() -> int:
+    """Memory available now: MemAvailable of /proc/meminfo, bounded by what the container has left."""
+    available = None
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    available = int(line.split()[1]) * 1024
+                    break
+    except (OSError, ValueError):
+        pass
+    if available is None:
+        try:  # macOS and other POSIX systems without /proc
+            available = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+        except (AttributeError, ValueError, OSError):
+            available = total_memory_bytes()
+    limit, usage = _cgroup_limit(), _cgroup_usage()
+    if limit is not None and usage is not None:
+        available = min(available, max(limit - usage, 0))
+    return int(available)
+
+
+def memory_budget_bytes(max_memory_gb: float | None = None) -> int:
+    """The budget in bytes: ``max_memory_gb`` GB (1e9 bytes) if given, else :data:`DEFAULT_FRACTION` of what is
+    available now."""
+    if max_memory_gb is None:
+        return int(DEFAULT_FRACTION * available_memory_bytes())
+    if isinstance(max_memory_gb, bool) or not isinstance(max_memory_gb, (int, float)) \
+            or not math.isfinite(max_memory_gb) or max_memory_gb <= 0:
+        raise ValueError(f"max_memory must be a positive number of GB, got {max_memory_gb!r}")
+    return int(max_memory_gb * 1e9)
