@@ -11,11 +11,8 @@ from __future__ import annotations
 import json
 import logging
 import math
-import shutil
 import sys
-import tempfile
 import time
-import warnings
 from pathlib import Path
 
 from .main import (UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads,
@@ -105,7 +102,7 @@ def handle_extrapolate(args) -> int:
     from nric.calculus import check_extrapolate_options
     from nric.errors import NRICError
 
-    from .commands_interpolate import _check_output_folder, replace_folder
+    from .commands_interpolate import _check_output_folder
 
     options = {"bending_weight": args.bending_weight, "bending_ratio": args.bending_ratio, "mu": args.mu,
                "lam": args.lam, "tol": args.tol, "tol_constraint": args.tol_constraint, "max_iter": args.max_iter}
@@ -117,41 +114,23 @@ def handle_extrapolate(args) -> int:
     _check_output_folder(args.out, inputs, args.force)
     configure_torch_threads()
 
-    from nric.io import atomic_write, check_output_path, load_meshes, save_mesh
-    from nric.space import ShapeSpace
+    from nric.io import atomic_write, check_output_path, load_meshes
+    from nric.outputs import extrapolate_to_folder
 
     (A, A1), F = load_meshes(inputs, degenerate_rtol=args.degenerate_tol)  # the one connectivity check
     if args.report is not None:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         check_output_path(args.report, inputs=inputs)
     progress = _StepProgress(not args.no_progress and log.getEffectiveLevel() <= logging.INFO, args.steps)
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            result = ShapeSpace(F).extrapolate(A, A1, args.steps, progress=progress, **options)
+    try:  # the same solve-and-write as an extrapolate job of nric batch
+        run = extrapolate_to_folder(args.out, A, A1, F, args.steps, inputs=inputs, options=options,
+                                    progress=progress, fmt=args.format, write_report=args.report is None)
     except NRICError as exc:  # what only the meshes rule out (a mesh that is not simply connected)
         raise UserError(_flag_message(str(exc))) from None
     finally:
         progress.close()
-    log_warnings(caught)  # the failure is reported below
-
-    report = result.report()
-    report["inputs"] = [str(p) for p in inputs]
-    digits = max(3, len(str(args.steps)))
-    names = [f"frame_{k:0{digits}d}.{args.format}" for k in range(len(result.vertices))]
-    report["frames"] = names
-    out = args.out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
-        for name, V in zip(names, result.vertices):
-            save_mesh(tmp / name, V, result.faces, inputs=inputs)
-        if args.report is None:
-            (tmp / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-        replace_folder(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    log_warnings(run.warnings)  # the failure is reported below
+    result, report, out = run.result, run.report, args.out
     if args.report is not None:
         with atomic_write(args.report, "w", inputs=inputs) as fh:
             fh.write(json.dumps(report, indent=2) + "\n")

@@ -12,11 +12,8 @@ import json
 import logging
 import math
 import re
-import shutil
 import sys
-import tempfile
 import time
-import warnings
 from pathlib import Path
 
 from .main import (UserError, add_command, add_degenerate_tol_argument, add_energy_arguments, configure_torch_threads,
@@ -155,23 +152,10 @@ def start_frame_files(folder: Path, n_steps: int) -> list[Path]:
 
 
 def replace_folder(new: Path, out: Path) -> None:
-    """Rename the finished folder ``new`` to ``out``, replacing an old ``out`` without a moment where neither exists.
+    """:func:`nric.outputs.replace_folder` (imported when called, so ``nric --help`` stays instant)."""
+    from nric.outputs import replace_folder as replace
 
-    The old folder is moved aside first and deleted only once the new one is in place, so a crash in between leaves
-    the old results (under ``.<name>.old-*``) rather than nothing; a failed rename puts the old one back.
-    """
-    if not out.exists():
-        new.rename(out)
-        return
-    aside = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-    aside.rmdir()  # mkdtemp made a unique name; rename needs it free
-    out.rename(aside)
-    try:
-        new.rename(out)
-    except BaseException:
-        aside.rename(out)
-        raise
-    shutil.rmtree(aside, ignore_errors=True)
+    replace(new, out)
 
 
 def _check_output_folder(out: Path, inputs, force: bool) -> None:
@@ -235,8 +219,8 @@ def handle_interpolate(args) -> int:
     _check_output_folder(args.out, inputs, args.force)
     configure_torch_threads()
 
-    from nric.geodesic import interpolate
-    from nric.io import atomic_write, check_output_path, load_meshes, save_mesh
+    from nric.io import atomic_write, check_output_path, load_meshes
+    from nric.outputs import interpolate_to_folder
 
     # load_meshes is the one place that checks files against each other: A, B and the frames of --start-from
     # (each against A, so a mismatch names both files).
@@ -250,11 +234,11 @@ def handle_interpolate(args) -> int:
 
     label = args.method if args.method != "geodesic" else f"geodesic/{options['solver']}"
     progress = _Progress(not args.no_progress and log.getEffectiveLevel() <= logging.INFO, label)
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            result = interpolate(A, B, F_a, args.steps, **dict(options, start=start), progress=progress,
-                                 skip=not args.full)
+    try:  # the same solve-and-write as every job of nric batch
+        run = interpolate_to_folder(args.out, A, B, F_a, args.steps, inputs=inputs, options=options, start=start,
+                                    skip=not args.full, progress=progress, frames=args.frames,
+                                    resample=args.resample, resample_error=args.resample_error, fmt=args.format,
+                                    write_report=args.report is None)
     except NRICError as exc:  # options that only the meshes rule out (--isometric on ends of other lengths)
         message = flag_message(str(exc))
         if message == str(exc):
@@ -262,35 +246,9 @@ def handle_interpolate(args) -> int:
         raise UserError(message) from None
     finally:
         progress.close()
-    log_warnings(caught)  # the failure is reported below
-
-    report = result.report()
-    report["inputs"] = [str(args.mesh_a), str(args.mesh_b)]
-    frames, resampled = result.vertices, None
-    if args.frames is not None:
-        from nric.space import ShapeSpace
-
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            resampled = ShapeSpace(F_a, mu=args.mu, lam=args.lam).resample(
-                result, args.frames, mode=args.resample or "exact", error=args.resample_error)
-        log_warnings(caught)
-        frames = resampled.vertices
-        report["resample"] = resampled.report()
-    digits = max(3, len(str(len(frames) - 1)))
-    out = args.out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
-    try:
-        for k, V in enumerate(frames):
-            save_mesh(tmp / f"frame_{k:0{digits}d}.{args.format}", V, result.faces, inputs=inputs)
-        report["frames"] = [f"frame_{k:0{digits}d}.{args.format}" for k in range(len(frames))]
-        if args.report is None:
-            (tmp / "report.json").write_text(json.dumps(report, indent=2) + "\n")
-        replace_folder(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    log_warnings(run.warnings)  # the failure is reported below
+    result, resampled, report = run.result, run.resampled, run.report
+    frames, out = report["frames"], args.out
     if args.report is not None:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         with atomic_write(args.report, "w", inputs=inputs) as fh:
