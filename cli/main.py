@@ -42,7 +42,7 @@ __all__ = [
 
 PROG = "nric"
 COMMAND_MODULES = ("commands_core", "commands_interpolate", "commands_extrapolate", "commands_mean",
-                   "commands_transfer", "view", "plot")
+                   "commands_transfer", "commands_batch", "view", "plot")
 THREADS_ENV = "NRIC_NUM_THREADS"
 
 log = logging.getLogger("nric.cli")
