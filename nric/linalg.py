@@ -35,6 +35,8 @@ __all__ = [
     "factorize_spd",
     "available_spd_backends",
     "nested_dissection_order",
+    "PatternFactors",
+    "cholmod_factor_entries",
 ]
 
 
@@ -345,6 +347,129 @@ class _CvxoptFactor:
         with _cvxopt_defaults(cholmod):
             cholmod.solve(self.factor, B)
         return np.array(B).reshape(np.shape(b))
+
+
+class PatternFactors:
+    """Many coexisting Cholesky factors of matrices on one symmetric pattern (the blocks of a multigrid
+    hierarchy), with one structure and one ordering for all of them.
+
+    With cvxopt, one lower-triangle ``spmatrix`` and the map from the pattern's data to it serve every factor:
+    a factor position keeps only its CHOLMOD factor (the symbolic analysis is made into it at its first
+    factorisation and reused after). A :class:`SPDSolver` per position would also keep its own copies of the
+    pattern, the analysed matrix and the embedding maps: about 15 MB a block on the finger, 0.9 GB at K = 32.
+    Other backends get one :class:`SPDSolver` per position.
+
+    Parameters
+    ----------
+    indptr, indices : the CSR structure of the (symmetric, both triangles) pattern, sorted indices.
+    ordering : (n,) fill-reducing permutation (or None: the backend's own).
+    """
+
+    def __init__(self, indptr, indices, backend: str = "auto", ordering=None):
+        self.backend = SPDSolver(backend).backend
+        self.n = len(indptr) - 1
+        self.indptr, self.indices = np.asarray(indptr), np.asarray(indices)
+        self.ordering = None if ordering is None else np.asarray(ordering, np.int64)
+        self._factors = {}  # position -> CHOLMOD factor (cvxopt) or SPDSolver
+        self._S = None
+        if self.backend == "cvxopt":
+            n = self.n
+            rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(self.indptr))
+            cols = self.indices.astype(np.int64)
+            lower = np.flatnonzero(rows >= cols)
+            self._lower = lower[np.argsort(cols[lower] * n + rows[lower], kind="stable")]  # csc order
+            self._lower_rows, self._lower_cols = rows[self._lower], cols[self._lower]
+
+    def _matrix(self, data) -> sp.csr_matrix:
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+
+    def factorize(self, position, data):
+        """The factor at ``position`` (any hashable) of the matrix with ``data`` on the pattern; raises
+        :class:`NotPositiveDefiniteError` if it is not positive definite."""
+        data = np.asarray(data, np.float64)
+        if not np.all(np.isfinite(data)):
+            raise NotPositiveDefiniteError("matrix has non-finite entries")
+        if self.backend != "cvxopt":
+            solver = self._factors.get(position)
+            if solver is None:
+                solver = self._factors[position] = SPDSolver(self.backend, ordering=self.ordering)
+            return solver.factorize(self._matrix(data))
+        import cvxopt
+        from cvxopt import cholmod
+
+        with _cvxopt_defaults(cholmod):  # the lock also keeps the shared matrix's values with this call
+            if self._S is None:
+                self._S = cvxopt.spmatrix(data[self._lower], self._lower_rows, self._lower_cols, (self.n, self.n))
+            else:
+                self._S.V = cvxopt.matrix(data[self._lower])
+            F = self._factors.get(position)
+            if F is None:
+                if self.ordering is not None and len(self.ordering) == self.n:
+                    p = cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i")
+                    F = cholmod.symbolic(self._S, p=p)
+                else:
+                    F = cholmod.symbolic(self._S)
+                self._factors[position] = F
+            try:
+                cholmod.numeric(self._S, F)
+            except ArithmeticError as exc:
+                raise NotPositiveDefiniteError(f"CHOLMOD: not positive definite (column {exc})") from None
+        return _CvxoptFactor(F)
+
+    def factor_entries(self, data=None) -> int | None:
+        """Entries (float64 values) of one factor of this pattern as CHOLMOD's symbolic analysis sizes it
+        (cvxopt only; None where it cannot be read). Analyses a throw-away copy: no factor is made."""
+        if self.backend != "cvxopt":
+            return None
+        import cvxopt
+        from cvxopt import cholmod
+
+        values = np.ones(len(self._lower)) if data is None else np.asarray(data, np.float64)[self._lower]
+        with _cvxopt_defaults(cholmod):
+            S = cvxopt.spmatrix(values, self._lower_rows, self._lower_cols, (self.n, self.n))
+            if self.ordering is not None and len(self.ordering) == self.n:
+                F = cholmod.symbolic(S, p=cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i"))
+            else:
+                F = cholmod.symbolic(S)
+        return cholmod_factor_entries(F, self.n)
+
+
+def cholmod_factor_entries(F, n: int) -> int | None:
+    """The number of float64 values CHOLMOD will store for the factor whose symbolic analysis is the cvxopt
+    capsule ``F`` (supernodal: ``xsize``; simplicial: the column counts' sum), read before any numeric work.
+
+    cvxopt exposes no accessor, so this reads CHOLMOD's ``cholmod_factor`` struct through the capsule: its
+    leading fields (``n, minor, Perm, ColCount, IPerm, nzmax, p, i, x, z, nz, next, prev, nsuper, ssize, xsize``
+    then the ``int`` flags ``ordering, is_ll, is_super``) have kept this layout from CHOLMOD 1 to 5. Anything
+    that does not check out (another capsule, a dimension that is not ``n``, an implausible size) gives None,
+    and the caller falls back to its model."""
+    import ctypes
+
+    try:
+        name = ctypes.pythonapi.PyCapsule_GetName
+        name.restype, name.argtypes = ctypes.c_char_p, [ctypes.py_object]
+        get = ctypes.pythonapi.PyCapsule_GetPointer
+        get.restype, get.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
+        capsule_name = name(F)
+        if not capsule_name or not capsule_name.startswith(b"CHOLMOD FACTOR"):
+            return None
+        address = get(F, capsule_name)
+        if not address:
+            return None
+        fields = (ctypes.c_size_t * 16).from_address(address)
+        flags = (ctypes.c_int * 3).from_address(address + 22 * ctypes.sizeof(ctypes.c_size_t))
+        if fields[0] != n or flags[2] not in (0, 1):
+            return None
+        if flags[2] == 1:
+            entries = int(fields[15])  # xsize
+        else:
+            if not fields[3]:
+                return None
+            counts = np.ctypeslib.as_array((ctypes.c_int64 * n).from_address(fields[3]))
+            entries = int(counts.sum())
+    except (AttributeError, TypeError, ValueError, OSError):
+        return None
+    return entries if n <= entries <= n * (n + 1) // 2 else None
 
 
 def _with_structure(A: sp.csc_matrix, lower) -> sp.csc_matrix:

@@ -30,9 +30,10 @@ coarse block that fails proves nothing about ``M``: the cycle then stops one lev
 SPD preconditioner).
 
 All blocks of all levels share one fill-reducing ordering (METIS on the per-shape pattern, computed once per
-solver); each block position keeps its own :class:`nric.linalg.SPDSolver`, whose symbolic analysis is done at
-its first factorisation and reused by every later Newton step (cvxopt's CHOLMOD refactorises numerically into
-one factor object per solver, so one analysis cannot be shared by factors that must coexist).
+solver) and one structure (:class:`nric.linalg.PatternFactors`); each block position keeps only its CHOLMOD
+factor, whose symbolic analysis is done at its first factorisation and reused by every later Newton step
+(cvxopt's CHOLMOD refactorises numerically into one factor object, so one analysis cannot be shared by factors
+that must coexist).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import NRICError
-from .linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_order
+from .linalg import NotPositiveDefiniteError, PatternFactors, SPDSolver, nested_dissection_order
 
 __all__ = ["TimeMultigridSolver", "TimeMultigridFactor", "time_interpolation", "pcg"]
 
@@ -271,7 +272,7 @@ class TimeMultigridSolver:
         self.n_unconverged = 0
         self.levels_used = None  # time grids (segments) of the last factor's hierarchy
         self._pattern = None
-        self._slots = {}  # (level, block) -> SPDSolver with the shared ordering and its own symbolic analysis
+        self._factors = None  # PatternFactors: (level, block) -> factor, one structure and ordering for all
         self._block_map = None  # where the entries of the last M's structure go (see _blocks)
         self.keep_blocks = False  # keep every level's diagonal blocks as matrices too (tests; more memory)
         self._jacobian_map = None  # the same for J (see _jacobian_blocks)
@@ -331,15 +332,7 @@ class TimeMultigridSolver:
         self._pattern = _Pattern(np.unique(np.concatenate(keys)), nf)
         ones_pattern = self._pattern.csr(np.ones(self._pattern.nnz))
         self.ordering = nested_dissection_order(ones_pattern, self.groups)
-        self._slots = {}
-
-    def _block_solver(self, level, k):
-        solver = self._slots.get((level, k))
-        if solver is None:
-            solver = SPDSolver(self.backend, ordering=self.ordering)
-            solver.expect_pattern(self._pattern.csr(np.ones(self._pattern.nnz)))
-            self._slots[(level, k)] = solver
-        return solver
+        self._factors = PatternFactors(self._pattern.indptr, self._pattern.indices, self.backend, self.ordering)
 
     def _blocks(self, M):
         """``(Ad, Ao)``: the diagonal and upper off-diagonal blocks of ``M`` (csr) as data on the block pattern,
@@ -464,7 +457,7 @@ class TimeMultigridSolver:
 
     def _factor(self, level, k, data):
         self.n_block_factorizations += 1
-        return self._block_solver(level, k).factorize(self._pattern.csr(data))
+        return self._factors.factorize((level, k), data)
 
 
 def _coarse_blocks(W, Hd, Ho, transpose):
