@@ -377,7 +377,14 @@ def _clean_temp(out: Path, names) -> None:
     names = set(names)
     for p in out.glob(".*.tmp"):
         if p.is_dir() and p.name[1:].rsplit(".", 2)[0] in names:
-            shutil.rmtree(p, ignore_errors=True)
+            # Renamed away first: an attempt still writing there (a task of a killed batch that its worker
+            # finishes) then fails to install it, rather than installing what is half deleted.
+            trash = p.with_name(f"{p.name}.deleting-{os.getpid()}")
+            try:
+                p.rename(trash)
+            except OSError:
+                continue
+            shutil.rmtree(trash, ignore_errors=True)
 
 
 # =========================================================================== one job (in a worker)
