@@ -47,8 +47,14 @@ def add_parsers(subparsers) -> None:
                         "augmented-lagrangian (the reference implementation's solver; 'al' for short)")
     p.add_argument("--linear-solver", choices=("auto", "direct", "multigrid"), default="auto",
                    help="for --solver kkt: direct (one Cholesky factor of the whole path), multigrid (PCG with "
-                        "a V-cycle in time over per-shape factors: memory linear in K), or auto (default; "
-                        "direct for now)")
+                        "a V-cycle in time over per-shape factors: memory linear in K), or auto (default: "
+                        "both sized before factorising; direct while its factor is small or under 6x the "
+                        "per-shape factors together, multigrid beyond or where direct does not fit "
+                        "--max-memory; report.json says which ran and why)")
+    p.add_argument("--max-memory", type=float, default=None, metavar="GB",
+                   help="peak memory this run may reach, in GB (default: what it holds plus 80%% of the "
+                        "available memory); a linear solver predicted not to fit is not started, and when none "
+                        "fits the run ends at once with exit code 2 and what each needs")
     p.add_argument("--start", choices=("linear", "half", "least-squares"), default="linear",
                    help="initial path for the geodesic solver (default: linear NRIC blend)")
     add_energy_arguments(p, size_of="bounding-box diagonal", ratio_of="mean edge length",
@@ -175,7 +181,8 @@ def _check_output_folder(out: Path, inputs, force: bool) -> None:
 _FLAGS = {"n_steps": "--steps", "method": "--method", "solver": "--solver", "start": "--start",
           "bending_weight": "--bending-weight", "bending_ratio": "--bending-ratio", "mu": "--mu", "lam": "--lambda",
           "tol": "--tol", "max_iter": "--max-iter", "max_time": "--max-time", "skip_tol": "--skip-tol",
-          "skip_rings": "--skip-rings", "isometric": "--isometric", "linear_solver": "--linear-solver"}
+          "skip_rings": "--skip-rings", "isometric": "--isometric", "linear_solver": "--linear-solver",
+          "max_memory": "--max-memory"}
 
 
 def flag_message(message: str) -> str:
@@ -194,7 +201,7 @@ def _options(args) -> dict:
             "bending_weight": args.bending_weight, "bending_ratio": args.bending_ratio, "mu": args.mu,
             "lam": args.lam, "tol": args.tol, "max_iter": args.max_iter, "max_time": args.max_time,
             "skip_tol": args.skip_tol, "skip_rings": args.skip_rings, "isometric": args.isometric,
-            "linear_solver": args.linear_solver}
+            "linear_solver": args.linear_solver, "max_memory": args.max_memory}
 
 
 def handle_interpolate(args) -> int:

@@ -243,6 +243,7 @@ def interpolate(
     skip_rings: int | None = None,
     isometric: bool = False,
     linear_solver: str = "auto",
+    max_memory: float | None = None,
 ) -> InterpolationResult:
     """Interpolate mesh A to mesh B (same faces ``F``) by ``n_steps`` segments.
 
@@ -299,7 +300,15 @@ def interpolate(
         How ``solver="kkt"`` solves its KKT systems: ``"direct"``, one Cholesky factor of the whole path's
         matrix (memory about ``(K - 1)^1.8``); ``"multigrid"``, PCG with a V-cycle in time over per-shape
         factors (:mod:`nric.time_multigrid`: memory linear in K, 8-11 iterations per solve for K = 4..64).
-        ``"auto"`` (default) is ``"direct"`` for now. The report's ``settings`` say which ran and why.
+        ``"auto"`` (default) sizes both before factorising (:mod:`nric.linear_plan`): direct while its factor
+        is small or less than 6 times the per-shape factors together, multigrid beyond (finger: from about
+        K = 16) or where the direct factor does not fit ``max_memory``. The report's ``settings`` say which
+        ran, why, and the predicted peaks (``linear_solver``, ``linear_solver_reason``, ``memory``).
+    max_memory : float, optional
+        GB this process may reach at its peak (default: what it holds now plus 80 % of the memory available).
+        A linear solver predicted not to fit is not started; when none fits, :class:`nric.memory.MemoryBudgetError`
+        (an :class:`NRICError`) says what each needs, before any large allocation. Applies to
+        ``solver="kkt"`` of ``method="geodesic"``.
     progress : callable(dict), optional
         Called after every solver iteration with the iteration record.
 
@@ -315,7 +324,7 @@ def interpolate(
     options = {"method": method, "solver": solver, "start": start, "bending_weight": bending_weight,
                "bending_ratio": bending_ratio, "mu": mu, "lam": lam, "tol": tol, "max_iter": max_iter,
                "max_time": max_time, "skip_tol": skip_tol, "skip_rings": skip_rings, "isometric": isometric,
-               "linear_solver": linear_solver}
+               "linear_solver": linear_solver, "max_memory": max_memory}
     check_interpolate_options(n_steps, **options)  # before the meshes: the first error is the options'
     A, B = check_shapes(A, B)
     space = ShapeSpace(F, n_vertices=len(A), mu=mu, lam=lam, spd_backend=spd_backend)

@@ -10,7 +10,10 @@ from __future__ import annotations
 import math
 import os
 
+from .errors import NRICError
+
 __all__ = ["DEFAULT_FRACTION", "MemoryBudgetError", "available_memory_bytes", "memory_budget_bytes",
+           "process_budget_bytes", "process_memory_bytes",
            "total_memory_bytes"]
 
 # Of the memory available when the solve starts: the rest is for the interpreter, the libraries (about 0.3 GB)
@@ -18,8 +21,9 @@ __all__ = ["DEFAULT_FRACTION", "MemoryBudgetError", "available_memory_bytes", "m
 DEFAULT_FRACTION = 0.8
 
 
-class MemoryBudgetError(MemoryError):
-    """No method fits the memory budget. Raised before the allocation, with what was needed and what was allowed."""
+class MemoryBudgetError(NRICError, MemoryError):
+    """No method fits the memory budget. Raised before the large allocations, with what each method needs and
+    what was allowed (an input error: a smaller problem or a larger budget is the way out)."""
 
 
 def _cgroup_limit() -> int | None:
@@ -88,3 +92,30 @@ def memory_budget_bytes(max_memory_gb: float | None = None) -> int:
             or not math.isfinite(max_memory_gb) or max_memory_gb <= 0:
         raise ValueError(f"max_memory must be a positive number of GB, got {max_memory_gb!r}")
     return int(max_memory_gb * 1e9)
+
+
+def process_memory_bytes() -> int:
+    """This process's resident memory now (VmRSS; the peak so far where that is all the platform tells)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    try:
+        import resource
+        import sys
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return int(peak if sys.platform == "darwin" else peak * 1024)  # bytes on macOS, KiB on Linux
+    except (ImportError, OSError, ValueError):
+        return 0
+
+
+def process_budget_bytes(max_memory_gb: float | None = None) -> int:
+    """The peak resident memory this process may reach: ``max_memory_gb`` GB if given (the whole process, as a
+    user reads it in ``top``), else what it holds now plus :data:`DEFAULT_FRACTION` of what is available."""
+    if max_memory_gb is None:
+        return process_memory_bytes() + memory_budget_bytes(None)
+    return memory_budget_bytes(max_memory_gb)

@@ -46,7 +46,8 @@ _REGION_WORTH = 0.5
 # ---------------------------------------------------------------------------------------------- validation
 def check_interpolate_options(n_steps, *, method="geodesic", solver="kkt", start="linear", bending_weight=None,
                               bending_ratio=None, mu=1.0, lam=1.0, tol=None, max_iter=None, max_time=None,
-                              skip_tol=None, skip_rings=None, isometric=False, linear_solver="auto") -> int:
+                              skip_tol=None, skip_rings=None, isometric=False, linear_solver="auto",
+                              max_memory=None) -> int:
     """Check the options of :meth:`ShapeSpace.interpolate` (without the meshes); returns ``n_steps`` as int.
 
     Every message begins with the name of the argument it is about (the CLI maps those names to its flags).
@@ -74,6 +75,9 @@ def check_interpolate_options(n_steps, *, method="geodesic", solver="kkt", start
             raise NRICError(f"{name} must be a number, got {value!r}")
         if value is not None:
             _check_number(name, value)
+    if max_memory is not None and (isinstance(max_memory, bool) or not isinstance(
+            max_memory, (int, float, np.integer, np.floating)) or not (np.isfinite(max_memory) and max_memory > 0)):
+        raise NRICError(f"max_memory must be a positive number of GB, got {max_memory!r}")
     if max_time is not None and not (np.isfinite(max_time) and max_time > 0):
         raise NRICError(f"max_time must be a positive number of seconds, got {max_time!r}")
     if tol is not None and not (np.isfinite(tol) and tol > 0):
@@ -423,7 +427,7 @@ class ShapeSpace:
                     spd_backend: str | None = None, progress=None, bending_ratio: float | None = None,
                     max_time: float | None = None, skip: bool = True, skip_tol: float | None = None,
                     skip_rings: int | None = None, isometric: bool = False, linear_solver: str = "auto",
-                    _t0: float | None = None):
+                    max_memory: float | None = None, _t0: float | None = None):
         """Interpolate A to B by ``n_steps`` segments: :func:`nric.interpolate` on this space (same options;
         ``mu``, ``lam``, ``spd_backend`` and the bending weight default to the space's).
 
@@ -439,7 +443,8 @@ class ShapeSpace:
         n_steps = check_interpolate_options(
             n_steps, method=method, solver=solver, start=start, bending_weight=bending_weight,
             bending_ratio=bending_ratio, mu=mu, lam=lam, tol=tol, max_iter=max_iter, max_time=max_time,
-            skip_tol=skip_tol, skip_rings=skip_rings, isometric=isometric, linear_solver=linear_solver)
+            skip_tol=skip_tol, skip_rings=skip_rings, isometric=isometric, linear_solver=linear_solver,
+            max_memory=max_memory)
         if method != "geodesic" and solver != "kkt":
             warnings.warn(f"interpolate: solver={solver!r} applies to method='geodesic' only; method={method!r} "
                           "uses Newton's method", UserWarning, stacklevel=2)
@@ -454,7 +459,7 @@ class ShapeSpace:
                          "isometric": bool(isometric)})
         job = _Job(self, A, B, n_steps, method, solver, start, start_frames, settings, tol, max_iter,
                    self.spd_backend if spd_backend is None else spd_backend, progress, max_time, t0)
-        job.linear_solver = linear_solver
+        job.linear_solver, job.max_memory = linear_solver, max_memory
         if method == "linear":
             job.linear()
         elif method == "geodesic":
@@ -479,7 +484,7 @@ class _Job:
         self.energy = space.energy(settings["bending_weight"], settings["mu"], settings["lambda"])
         self.zA, self.zB = to_nric(A, self.topo), to_nric(B, self.topo)
         self.sres = self.sres2 = None
-        self.linear_solver = "auto"
+        self.linear_solver, self.max_memory = "auto", None
 
     def _solve_nodal(self, start_positions, max_time):
         from .nodal_path import solve_nodal_geodesic
@@ -519,17 +524,7 @@ class _Job:
             solve_needed = problem.n > 0 and not skip_note
             spd = None
             if solve_needed and self.solver == "kkt":
-                choice, why = _choose_linear_solver(self.linear_solver, problem)
-                self.settings["linear_solver"], self.settings["linear_solver_reason"] = choice, why
-                if choice == "multigrid":
-                    from .time_multigrid import TimeMultigridSolver
-
-                    # Per-shape blocks: no whole-path ordering or analysis (the block ordering is made at the
-                    # first factorisation).
-                    spd = TimeMultigridSolver.for_problem(problem, self.spd_backend)
-                else:
-                    # Set-up, reused by the next call of this pattern: structures, ordering, symbolic analysis.
-                    spd = lent.enter_context(self.space.kkt_factorization(problem, self.spd_backend))
+                spd = self._linear_solver(problem, lent)
             self.t_setup = time.perf_counter()
             if not solve_needed:
                 # Nothing to solve: every inner shape is the common NRIC (a given start path is not the answer).
@@ -563,6 +558,29 @@ class _Job:
         else:
             self._refine_in_positions(Z)
         self.t_rec = time.perf_counter()
+
+    def _linear_solver(self, problem, lent):
+        """The KKT systems' solver, chosen and sized before any numeric factorisation (nric.linear_plan);
+        the choice, its reason and the predicted peaks go into the settings."""
+        plan = _choose_linear_solver(self.linear_solver, problem, self.spd_backend, self.max_memory)
+        spd = None
+        if plan.choice == "direct":
+            # Set-up, reused by the next call of this pattern: structures, ordering, symbolic analysis.
+            spd = lent.enter_context(self.space.kkt_factorization(problem, self.spd_backend))
+            if plan.predicted_peak_bytes:
+                from .linear_plan import confirm_direct
+
+                plan = confirm_direct(plan, spd, problem, self.linear_solver)
+        if plan.choice == "multigrid":
+            from .time_multigrid import TimeMultigridSolver
+
+            # Per-shape blocks: no whole-path ordering or analysis (the one of a block is made by the plan, or
+            # at the first factorisation).
+            spd = plan.multigrid or TimeMultigridSolver.for_problem(problem, self.spd_backend)
+        self.settings["linear_solver"], self.settings["linear_solver_reason"] = plan.choice, plan.reason
+        if plan.predicted_peak_bytes:
+            self.settings["memory"] = plan.report()
+        return spd
 
     def _refine_in_positions(self, Z):
         """Vertex integrability does not make NRIC a mesh's on annuli or tori (the holonomy around their loops
@@ -643,18 +661,27 @@ class _Job:
             step_energies_bending=parts["bending"].numpy(), history=history)
 
 
-def _choose_linear_solver(requested, problem):
-    """``(choice, reason)``: the linear solver of the KKT-Newton path solve, "direct" (the whole-path Cholesky
-    factor) or "multigrid" (PCG with the V-cycle in time, :mod:`nric.time_multigrid`).
+def _choose_linear_solver(requested, problem, backend="auto", max_memory=None):
+    """The :class:`nric.linear_plan.LinearSolverPlan` of the KKT-Newton path solve: "direct" (the whole-path
+    Cholesky factor) or "multigrid" (PCG with the V-cycle in time, :mod:`nric.time_multigrid`).
 
-    "auto" is "direct" for now: the per-shape multigrid wins in memory from K = 4 on (finger) but in time only
-    from about K = 16 (/tmp/research17/REPORT.md, measured on captured steps, not yet in whole solves of the
-    library), and the direct solver's results are the reference every test pins."""
-    if requested == "auto":
-        return "direct", "auto: the direct whole-path factor (no automatic switch to multigrid yet)"
-    if requested == "multigrid" and len(problem.free_shapes) < 1:
-        return "direct", "multigrid asked for, but there are no inner shapes"
-    return requested, "asked for"
+    A small problem under "auto" without a budget is not sized (that would cost a per-shape ordering and
+    analysis, 0.2 s on the finger, on solves that take a fraction of a second): its whole-path factor, by the
+    model of :mod:`nric.linear_plan` from the structure alone, is far below every threshold."""
+    from .linear_plan import DIRECT_SMALL_BYTES, WHOLE_PATH_FILL, LinearSolverPlan, plan_linear_solver
+
+    nb = len(problem.free_shapes)
+    if nb < 1:
+        return LinearSolverPlan("direct", "no inner shapes (multigrid needs them)" if requested == "multigrid"
+                                else "no inner shapes", 0)
+    if requested == "auto" and max_memory is None:
+        H, HC, J = problem.structure_matrices()
+        per_shape = (H.nnz + (HC.nnz if HC is not None else 0) + (J.nnz if J is not None else 0)) / nb
+        model = 8 * 3.3 * per_shape * WHOLE_PATH_FILL[0] * nb ** WHOLE_PATH_FILL[1]
+        if model < DIRECT_SMALL_BYTES / 4:
+            return LinearSolverPlan("direct", f"auto: small problem (whole-path factor about {model / 1e9:.2f} GB "
+                                    "by the model): direct", 0)
+    return plan_linear_solver(problem, requested, backend, max_memory)
 
 
 def _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, coordinate_scale=None):

@@ -329,7 +329,7 @@ class TimeMultigridSolver:
             keys.append(_csr_keys((ones.T @ ones).tocsr()))
         if old is not None:
             keys.append(old.keys)
-        self._pattern = _Pattern(np.unique(np.concatenate(keys)), nf)
+        self._pattern = _Pattern(_sorted_unique(np.concatenate(keys)), nf)
         ones_pattern = self._pattern.csr(np.ones(self._pattern.nnz))
         self.ordering = nested_dissection_order(ones_pattern, self.groups)
         self._factors = PatternFactors(self._pattern.indptr, self._pattern.indices, self.backend, self.ordering)
@@ -472,6 +472,13 @@ def _coarse_blocks(W, Hd, Ho, transpose):
     Hco = ((W[:, :-1] * W[:, 1:]).T @ Hd + (Wd[:, :-1] * Wn[:, 1:]).T @ Ho
            + (Wn[:, :-1] * Wd[:, 1:]).T @ HoT)
     return Hcd, Hco
+
+
+def _sorted_unique(keys: np.ndarray) -> np.ndarray:
+    """``np.unique(keys)`` by a sort: numpy 2.4 hashes where no inverse is asked for, 21 s against 0.3 s for
+    12M keys (finger K = 16's block pattern took 4.5 s of a 6.5 s set-up)."""
+    keys = np.sort(keys)
+    return keys[np.concatenate([[True], keys[1:] != keys[:-1]])] if len(keys) else keys
 
 
 def _canonical(A) -> sp.csr_matrix:

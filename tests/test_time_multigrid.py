@@ -201,7 +201,7 @@ def test_multigrid_interpolation_matches_direct(name):
     assert mg.solver_result.stats.n_krylov_iterations == stats["pcg_iterations"]
     assert direct.solver_result.stats.n_krylov_iterations == 0
     report = mg.report()
-    assert report["settings"]["linear_solver_reason"] == "asked for"
+    assert report["settings"]["linear_solver_reason"].startswith("asked for")
 
 
 def test_auto_is_direct_and_bad_names_are_refused():

@@ -1,0 +1,163 @@
+"""Which linear solver a KKT-Newton path solve uses, and whether it fits the memory budget (issue 17).
+
+Two ways to solve the Newton systems of a path of ``K - 1`` inner shapes:
+
+* ``"direct"``: one Cholesky factor of the whole path's KKT matrix. Cheapest for small ``K * E``, but its fill
+  grows like ``(K - 1)^1.8`` (finger: 0.1 / 0.5 / 2 / ~7 GB at K = 4 / 8 / 16 / 32);
+* ``"multigrid"``: PCG with a V-cycle in time over per-shape factors (:mod:`nric.time_multigrid`), memory linear
+  in ``K`` (about ``2 (K - 1)`` factors of one shape), more work per Newton step.
+
+:func:`plan_linear_solver` sizes both before any numeric factorisation: the per-shape factor from CHOLMOD's
+symbolic analysis of one block (exact: the ``xsize`` CHOLMOD allocates), the whole-path factor first from a model
+(``WHOLE_PATH_FILL``: fitted on the finger at K = 4, 8, 16 and plate4SD at K = 14) and then, once the direct
+solver's own symbolic analysis is made, exactly (:func:`confirm_direct`). "auto" takes the direct factor while
+it is small or not much larger than the multigrid's factors together (the time crossover: equal wall time on the
+finger at K = 16, where the ratio is 6.5), and the multigrid beyond; a method that would not fit the budget is
+never started, and when neither fits, :class:`nric.memory.MemoryBudgetError` says what each needs.
+
+The other memory of a solve (the Hessian, constraint and Jacobian values, the KKT matrix and the temporaries of
+its sums) is ``BYTES_PER_ENTRY`` per stored entry of the Hessian, constraint Hessian and Jacobian structures,
+measured as the peak resident memory of whole solves beyond the factors: 80-92 bytes on the finger at K = 4 and
+8 and on plate4SD at K = 14 (predicted against measured peaks, direct: 0.84 / 0.77 GB, 1.85 / 1.68 GB,
+1.90 / 1.80 GB; multigrid, finger K = 8: 1.36 / 1.27 GB). The whole-path model gave 79.1M and 95.8M factor
+entries where the analysis found 75.8M and 91.7M.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .memory import MemoryBudgetError, process_budget_bytes, process_memory_bytes
+
+__all__ = ["LinearSolverPlan", "plan_linear_solver", "confirm_direct"]
+
+WHOLE_PATH_FILL = (1.3, 1.8)  # factor entries ~ 1.3 * (one shape's factor entries) * (K - 1)^1.8
+DIRECT_TO_MULTIGRID_RATIO = 6.0  # auto: multigrid once the whole-path factor is this many times theirs ...
+DIRECT_SMALL_BYTES = 1.0e9  # ... and more than this (small factors: the direct solve is fastest)
+BYTES_PER_ENTRY = 95.0  # the rest of a solve, per entry of the H, HC, J structures (see the docstring)
+MULTIGRID_BLOCK_ARRAYS = 2  # float64 arrays of one block pattern per inner shape beyond the rest (coarse levels)
+FACTOR_OVERHEAD = 1.1  # CHOLMOD's integer structure and workspace beyond the factor's values
+_MODEL_FILL_PER_ENTRY = 3.3  # one shape's factor entries per entry of its pattern, where CHOLMOD cannot be read
+
+
+@dataclass
+class LinearSolverPlan:
+    """The choice and the sizes behind it (``report()`` goes into ``report.json``)."""
+
+    choice: str
+    reason: str
+    budget_bytes: int
+    predicted_peak_bytes: dict = field(default_factory=dict)
+    basis: dict = field(default_factory=dict)
+    multigrid: object = None  # the analysed TimeMultigridSolver when it was sized (reused by the solve)
+
+    def report(self) -> dict:
+        return {"budget_GB": round(self.budget_bytes / 1e9, 3),
+                "predicted_peak_GB": {k: round(v / 1e9, 3) for k, v in self.predicted_peak_bytes.items()},
+                "basis": dict(self.basis)}
+
+
+def _time_blocks(n_inner: int) -> int:
+    """Factors of the V-cycle in time: the inner shapes of every level K -> ceil(K/2) -> ... -> 2."""
+    total, Kl = n_inner, n_inner + 1
+    while Kl > 2:
+        Kl = (Kl + 1) // 2
+        total += Kl - 1
+    return total
+
+
+def _gb(x: float) -> str:
+    return f"{x / 1e9:.2f} GB"
+
+
+def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memory=None) -> LinearSolverPlan:
+    """Choose "direct" or "multigrid" for the KKT-Newton solve of the path problem ``problem``.
+
+    ``requested``: "auto", "direct" or "multigrid"; ``max_memory``: GB the process may reach at its peak (None:
+    what it holds now plus 80 % of the available memory). Raises :class:`MemoryBudgetError` when the requested
+    method, or under "auto" every method, is predicted not to fit."""
+    from .time_multigrid import TimeMultigridSolver
+
+    budget = process_budget_bytes(max_memory)
+    nb = len(problem.free_shapes)
+    H, HC, J = problem.structure_matrices()
+    entries = H.nnz + (HC.nnz if HC is not None else 0) + (J.nnz if J is not None else 0)
+    base = process_memory_bytes() + BYTES_PER_ENTRY * entries
+    if nb < 1:
+        return LinearSolverPlan("direct", "no inner shapes", budget)
+    mg = TimeMultigridSolver.for_problem(problem, backend).analyse_problem(problem, H, HC, J)
+    block_pattern = mg._pattern.nnz
+    e_block = mg._factors.factor_entries()
+    basis = {"shape_factor": "CHOLMOD symbolic analysis" if e_block is not None else "model (no CHOLMOD)"}
+    if e_block is None:
+        e_block = int(_MODEL_FILL_PER_ENTRY * block_pattern)
+    n_blocks = _time_blocks(nb)
+    mg_peak = base + 8 * FACTOR_OVERHEAD * e_block * n_blocks + 8 * MULTIGRID_BLOCK_ARRAYS * block_pattern * nb
+    c, a = WHOLE_PATH_FILL
+    e_direct = c * e_block * max(nb, 1) ** a
+    direct_factor = 8 * FACTOR_OVERHEAD * e_direct
+    direct_peak = base + direct_factor
+    basis["whole_path_factor"] = f"model {c} x shape factor x (K - 1)^{a} (before its analysis)"
+    basis.update(shape_factor_entries=int(e_block), factors_multigrid=int(n_blocks),
+                 whole_path_factor_entries=int(e_direct), structure_entries=int(entries))
+    plan = LinearSolverPlan("direct", "", budget, {"direct": direct_peak, "multigrid": mg_peak}, basis, mg)
+    fits = {"direct": direct_peak <= budget, "multigrid": mg_peak <= budget}
+    needs = (f"direct {_gb(direct_peak)} (predicted), multigrid {_gb(mg_peak)}, budget {_gb(budget)}")
+    if requested in ("direct", "multigrid"):
+        if not fits[requested]:
+            raise MemoryBudgetError(
+                f"linear_solver={requested!r} does not fit the memory budget: needs {needs}"
+                + ("" if requested == "multigrid" or not fits["multigrid"] else
+                   "; linear_solver='multigrid' (or 'auto') fits") + " (the budget: max_memory, --max-memory)")
+        plan.choice, plan.reason = requested, f"asked for; {needs}"
+        return plan
+    ratio = e_direct / (e_block * n_blocks)
+    if not fits["direct"] and not fits["multigrid"]:
+        raise MemoryBudgetError(f"no linear solver fits the memory budget: {needs} (the budget: max_memory, --max-memory; "
+                                "fewer steps or a smaller mesh need less)")
+    if not fits["direct"]:
+        plan.choice, plan.reason = "multigrid", f"auto: the whole-path factor does not fit ({needs})"
+    elif fits["multigrid"] and ratio > DIRECT_TO_MULTIGRID_RATIO and direct_factor > DIRECT_SMALL_BYTES:
+        plan.choice = "multigrid"
+        plan.reason = (f"auto: the whole-path factor ({_gb(direct_factor)}) is {ratio:.1f} x the per-shape factors "
+                       f"together (> {DIRECT_TO_MULTIGRID_RATIO:g}: multigrid is as fast or faster there); {needs}")
+    else:
+        plan.choice = "direct"
+        plan.reason = (f"auto: the whole-path factor ({_gb(direct_factor)}, {ratio:.1f} x the per-shape factors) "
+                       f"is the fastest; {needs}")
+    return plan
+
+
+def confirm_direct(plan: LinearSolverPlan, spd, problem, requested: str) -> LinearSolverPlan:
+    """After the direct solver's symbolic analysis (``spd``: an analysed :class:`nric.linalg.SPDSolver`), its
+    factor's exact size replaces the model. ``plan.choice`` becomes "multigrid" under "auto" when the exact
+    factor does not fit; :class:`MemoryBudgetError` when the direct solver was asked for and does not fit."""
+    from .linalg import cholmod_factor_entries
+
+    symbolic = getattr(spd, "_symbolic", None)
+    if symbolic is None or "direct" not in plan.predicted_peak_bytes:
+        return plan
+    entries = cholmod_factor_entries(symbolic[4], problem.n)
+    if entries is None:
+        return plan
+    old = plan.predicted_peak_bytes["direct"]
+    base = old - 8 * FACTOR_OVERHEAD * plan.basis["whole_path_factor_entries"]
+    peak = base + 8 * FACTOR_OVERHEAD * entries
+    plan.predicted_peak_bytes["direct"] = peak
+    plan.basis.update(whole_path_factor="CHOLMOD symbolic analysis", whole_path_factor_entries=int(entries))
+    if peak <= plan.budget_bytes:
+        return plan
+    needs = (f"direct {_gb(peak)} (from its symbolic analysis), multigrid "
+             f"{_gb(plan.predicted_peak_bytes['multigrid'])}, budget {_gb(plan.budget_bytes)}")
+    if requested == "auto" and plan.predicted_peak_bytes["multigrid"] <= plan.budget_bytes:
+        plan.choice, plan.reason = "multigrid", f"auto: the whole-path factor does not fit ({needs})"
+        return plan
+    raise MemoryBudgetError(f"linear_solver={requested!r}: the whole-path factor does not fit the memory budget: "
+                            f"needs {needs} (the budget: max_memory, --max-memory)")
+
+
+def predicted_peak(plan: LinearSolverPlan) -> float:
+    """The predicted peak of the chosen method, in bytes."""
+    return float(plan.predicted_peak_bytes.get(plan.choice, np.nan))
