@@ -372,10 +372,17 @@ def _folder_hash(folder: Path):
     return batch.get("job_hash") if isinstance(batch, dict) else None
 
 
+_BATCH_FILES = ("summary.csv", "summary.parquet", "energy_matrix.npy", "energy_matrix.csv", "length_matrix.npy",
+                "length_matrix.csv")
+
+
 def _clean_temp(out: Path, names) -> None:
-    """Remove the temporary folders ``.<job>.XXXX.tmp`` that killed attempts left (no attempt is running)."""
+    """Remove what killed attempts left: temporary folders ``.<job>.XXXX.tmp`` and temporary summary files."""
     names = set(names)
     for p in out.glob(".*.tmp"):
+        if p.is_file() and p.name[1:].rsplit(".", 2)[0] in _BATCH_FILES:  # a killed batch's summary, half written
+            p.unlink(missing_ok=True)
+            continue
         if p.is_dir() and p.name[1:].rsplit(".", 2)[0] in names:
             # Renamed away first: an attempt still writing there (a task of a killed batch that its worker
             # finishes) then fails to install it, rather than installing what is half deleted.

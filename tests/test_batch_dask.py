@@ -171,6 +171,7 @@ def test_the_batch_killed_and_rerun_on_a_scheduler(cluster, tmp_path, capsys):
     assert {summary[n]["status"] for n in finished} == {"skipped"}
     assert {summary[n]["status"] for n in names} <= {"skipped", "done"}
     assert {n: mtimes(out / n) for n in finished} == before
+    _wait(lambda: not any(cluster.client.processing().values()), 60, "the killed batch's last tasks")
     _check_results(out, names)
 
 
