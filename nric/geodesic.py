@@ -263,11 +263,13 @@ def interpolate(
     method : {"geodesic", "linear", "nodal"}
     solver : {"kkt", "augmented-lagrangian"}
         For ``method="geodesic"``. ``"kkt"`` also solves the nodal problem (as unconstrained Newton).
-    start : {"linear", "half", "least-squares"} or (n_steps + 1, n_vertices, 3) array
+    start : {"linear", "half", "least-squares", "multilevel"} or (n_steps + 1, n_vertices, 3) array
         Initial path for the geodesic solvers: linear blend (of NRIC for ``"geodesic"``, of positions for
         ``"nodal"``), the reference code's half/half start, the linear NRIC blend reconstructed by least
-        squares (for ``"nodal"`` too: a start that keeps large rotations intact), or the frames of a path (a
-        converged one restarts in 0-1 iterations).
+        squares (for ``"nodal"`` too: a start that keeps large rotations intact), ``"multilevel"``
+        (``method="geodesic"``: the geodesic of at most 4 steps, refined ``K -> ceil(K/2) -> ...`` by geodesic
+        midpoints of neighbouring shapes, :mod:`nric.multilevel`; fewer full-size Newton steps), or the frames
+        of a path (a converged one restarts in 0-1 iterations).
     bending_weight, mu, lam : float
         Energy parameters (Sassen et al. 2020, Sec. 5): ``W = W_mem(mu, lam) + bending_weight * W_bend``.
         Default bending weight: the paper's 1e-3 for meshes of about unit size, scaled with the squared size

@@ -35,7 +35,7 @@ __all__ = ["ShapeSpace", "check_interpolate_options", "METHODS", "SOLVERS", "STA
 
 METHODS = ("geodesic", "linear", "nodal")
 SOLVERS = ("kkt", "augmented-lagrangian")
-STARTS = ("linear", "half", "least-squares")
+STARTS = ("linear", "half", "least-squares", "multilevel")
 LINEAR_SOLVERS = ("auto", "direct", "multigrid")  # of the KKT-Newton path solve (see _choose_linear_solver)
 
 # Restricted solves only while the free part is at most this fraction of the edges (else the full problem: the
@@ -94,6 +94,8 @@ def check_interpolate_options(n_steps, *, method="geodesic", solver="kkt", start
             raise NRICError(f"start must be one of {STARTS} or an array of frames, got {start!r}")
     elif method == "linear":
         raise NRICError("start frames apply to method='geodesic' or 'nodal'; method='linear' has no start")
+    if start == "multilevel" and method != "geodesic":
+        raise NRICError(f"start='multilevel' applies to method='geodesic' only, got method={method!r}")
     if isometric and method != "geodesic":
         raise NRICError(f"isometric=True applies to method='geodesic' only, got method={method!r}")
     return int(n_steps)
@@ -517,8 +519,13 @@ class _Job:
         problem = self.space.path_problem(zA, zB, K, bending_weight=self.settings["bending_weight"],
                                           mu=self.settings["mu"], lam=self.settings["lambda"], free=free,
                                           constraint_vertices=vertices, z_held=zA)
-        Z0 = to_nric(self.start_frames, topo) if self.start_frames is not None else \
-            start_path(zA, zB, K, self.start, topo=topo, V_start=self.A)
+        if self.start_frames is not None:
+            Z0 = to_nric(self.start_frames, topo)
+        elif self.start == "multilevel" and problem.n > 0 and not skip_note:
+            Z0 = self._multilevel_start(free, vertices)
+        else:
+            Z0 = start_path(zA, zB, K, "linear" if self.start == "multilevel" else self.start, topo=topo,
+                            V_start=self.A)
         x0 = problem.x_from_path(Z0)
         with contextlib.ExitStack() as lent:
             solve_needed = problem.n > 0 and not skip_note
@@ -558,6 +565,28 @@ class _Job:
         else:
             self._refine_in_positions(Z)
         self.t_rec = time.perf_counter()
+
+    def _multilevel_start(self, free, vertices):
+        """The start path by coarse solve and midpoint refinement in time (:mod:`nric.multilevel`), each solve
+        of the same energy and region, to the looser tolerances of a start."""
+        from .geodesic import start_path
+        from .multilevel import multilevel_start
+
+        s = self.settings
+
+        def solve(za, zb, K):
+            problem = self.space.path_problem(za, zb, K, bending_weight=s["bending_weight"], mu=s["mu"],
+                                              lam=s["lambda"], free=free, constraint_vertices=vertices,
+                                              z_held=self.zA)
+            x0 = problem.x_from_path(start_path(za, zb, K, "linear"))
+            with self.space.kkt_factorization(problem, self.spd_backend) as spd:
+                result = _run_solver(problem, x0, "kkt", None, None, self.spd_backend, None, None, start_only=True,
+                                     spd=spd)
+            return problem.path(result.x).numpy(), result
+
+        Z, info = multilevel_start(solve, self.zA, self.zB, self.K)
+        s["start_multilevel"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in info.items()}
+        return Z
 
     def _linear_solver(self, problem, lent):
         """The KKT systems' solver, chosen and sized before any numeric factorisation (nric.linear_plan);

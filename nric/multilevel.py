@@ -1,0 +1,74 @@
+"""A multilevel start in time for the NRIC path problem (issue 17, item 1): fewer full-size Newton steps.
+
+The Euler-Lagrange equation of inner shape ``k`` of a time-discrete geodesic involves only ``W(z_k-1, z_k) +
+W(z_k, z_k+1)``: it is the equation of the geodesic of two steps between ``z_k-1`` and ``z_k+1``, whose one inner
+shape is the *geodesic midpoint* of its neighbours. So a path of ``K`` steps is refined from one of ``K / 2`` by
+inserting, between consecutive coarse shapes, their midpoint: an independent problem of one inner shape each, small
+and all of one pattern (one ordering and symbolic analysis serve every midpoint). The levels halve exactly
+(``K -> K/2 -> ... -> K0``, down to ``K0 <= 4`` or an odd ``K0``): a discrete geodesic has steps of equal energy,
+so a coarse shape ``j`` belongs at time ``j / Kc``, which is a fine node only when ``Kc`` divides ``K`` (nested but
+uneven grids, e.g. 7 -> 4, would place the coarse shapes up to half a fine step off). The coarsest path is solved in
+full, each finer one is only refined, and the full problem is then solved from the refined path (its shapes
+integrable: the start multipliers are the least-squares ones). With no coarser level (``K <= 4`` or odd) the start
+is the linear blend.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+__all__ = ["time_levels", "multilevel_start"]
+
+COARSEST = 4  # the coarsest path solved in full has at most this many steps
+
+
+def time_levels(n_steps: int, coarsest: int = COARSEST) -> list[int]:
+    """``[K, K/2, ..., K0]``, halving while the count is even and above ``coarsest`` (``[K]``: no coarser
+    level)."""
+    levels = [int(n_steps)]
+    while levels[-1] > coarsest and levels[-1] % 2 == 0:
+        levels.append(levels[-1] // 2)
+    return levels
+
+
+def multilevel_start(solve, zA, zB, n_steps: int, coarsest: int = COARSEST):
+    """The start path ``(n_steps + 1, 2E)`` and a summary.
+
+    ``solve(z_start, z_end, K)`` returns ``(Z, result)``: the NRIC path of ``K`` steps between two NRIC vectors
+    (solved from the linear blend, the caller's energy, region and solver) and the solver's result. A coarse or
+    midpoint solve that does not converge still gives its best iterate (the full solve decides; the summary counts
+    them); a path that is not finite falls back to the linear blend between its ends."""
+    t0 = time.perf_counter()
+    levels = time_levels(n_steps, coarsest)
+    if len(levels) == 1:
+        t = (np.arange(n_steps + 1) / n_steps)[:, None]
+        return (1 - t) * zA + t * zB, {"levels": levels, "note": "no coarser level (K <= 4 or odd): linear blend",
+                                       "seconds": time.perf_counter() - t0}
+    K0 = levels[-1]
+    Z, result = solve(zA, zB, K0)
+    info = {"levels": levels, "coarse_iterations": int(result.stats.n_iterations), "midpoints": 0,
+            "midpoint_iterations": 0, "unconverged": int(not result.success), "fallbacks": 0}
+    Z = _finite_or_blend(Z, zA, zB, info)
+    for Kf in reversed(levels[:-1]):  # loop over time levels, coarse to fine
+        fine = np.empty((Kf + 1, Z.shape[1]))
+        fine[0::2] = Z
+        for j in range(len(Z) - 1):  # loop over coarse segments (path steps)
+            mid, r = solve(Z[j], Z[j + 1], 2)
+            mid = _finite_or_blend(mid, Z[j], Z[j + 1], info)
+            fine[2 * j + 1] = mid[1]
+            info["midpoints"] += 1
+            info["midpoint_iterations"] += int(r.stats.n_iterations)
+            info["unconverged"] += int(not r.success)
+        Z = fine
+    info["seconds"] = time.perf_counter() - t0
+    return Z, info
+
+
+def _finite_or_blend(Z, za, zb, info):
+    if np.all(np.isfinite(Z)):
+        return Z
+    info["fallbacks"] += 1
+    t = (np.arange(len(Z)) / (len(Z) - 1))[:, None]
+    return (1 - t) * za + t * zb
