@@ -26,6 +26,7 @@ Lengths: ``geodesic_length`` is ``sqrt(path_energy)`` (``path_energy = K * sum_k
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -41,7 +42,8 @@ from pathlib import Path
 from .errors import NRICError
 
 __all__ = ["KINDS", "SUMMARY_COLUMNS", "DistanceMatrix", "Job", "all_pairs_jobs", "distance_matrix", "job_hash",
-           "read_jobs", "jobs_from_rows", "matrix_from_records", "mesh_files", "pending", "run", "run_job", "write_summary"]
+           "jobs_from_rows", "matrix_from_records", "mesh_files", "pending", "read_jobs", "run", "run_job",
+           "write_summary"]
 
 KINDS = ("interpolate", "mean", "extrapolate")
 MESH_SUFFIXES = (".ply", ".obj", ".off")
@@ -55,8 +57,8 @@ _COMMON = {"bending_weight": _FLOAT, "bending_ratio": _FLOAT, "mu": _FLOAT, "lam
 # The options of each kind, with the type a CSV cell is read as (names of the library's keyword arguments).
 OPTIONS = {
     "interpolate": {**_COMMON, "method": _STR, "solver": _STR, "start": _STR, "max_time": _FLOAT,
-                    "skip_tol": _FLOAT, "skip_rings": _INT, "isometric": _BOOL, "linear_solver": _STR,
-                    "full": _BOOL, "frames": _INT, "resample": _STR, "resample_error": _BOOL},
+                    "max_memory": _FLOAT, "skip_tol": _FLOAT, "skip_rings": _INT, "isometric": _BOOL,
+                    "linear_solver": _STR, "full": _BOOL, "frames": _INT, "resample": _STR, "resample_error": _BOOL},
     "extrapolate": {**_COMMON, "tol_constraint": _FLOAT},
     "mean": {**_COMMON, "weights": list, "start": _STR, "placement": _STR, "max_time": _FLOAT},
 }
@@ -289,7 +291,8 @@ def read_jobs(path, *, defaults=None) -> list[Job]:
     ``;``), ``K`` (or ``steps``), ``out`` (the job's folder name; default ``<a>__<b>_K<K>``) and any option of
     :func:`nric.interpolate` (``method``, ``solver``, ``start``, ``bending_weight``, ``bending_ratio``, ``mu``,
     ``lambda``, ``tol``, ``max_iter``, ``max_time``, ``skip_tol``, ``skip_rings``, ``isometric``,
-    ``linear_solver``, ``full``, ``frames``, ``resample``, ``resample_error``, ``degenerate_tol``, ``format``), of
+    ``linear_solver``, ``max_memory``, ``full``, ``frames``, ``resample``, ``resample_error``, ``degenerate_tol``,
+    ``format``), of
     extrapolate (``tol_constraint``) or mean (``weights``, separated by ``;``, ``placement``). Empty cells take
     the default; relative paths are relative to the CSV file's folder. ``defaults``: values for every row (a
     cell overrides them).
@@ -491,14 +494,17 @@ def run_job(job: Job, out, h: str | None = None, *, max_memory: float | None = N
         mu, lam = float(opts.get("mu", 1.0)), float(opts.get("lam", 1.0))
         space = _space(F, meshes.shape[1], mu, lam)
         extra = {"batch": {"job_hash": h, "name": job.name, "kind": job.kind}}
-        keep = lambda folder: _folder_hash(folder) == h  # noqa: E731
-        common = dict(inputs=list(job.inputs), fmt=fmt, report_extra=extra, space=space, keep=keep,
-                      progress=progress)
+        def keep(folder):  # another attempt of this job was there first
+            return _folder_hash(folder) == h
+
+        common = {"inputs": list(job.inputs), "fmt": fmt, "report_extra": extra, "space": space, "keep": keep,
+                  "progress": progress}
         if job.kind == "interpolate":
             skip = not opts.pop("full", False)
             frames, resample = opts.pop("frames", None), opts.pop("resample", None)
             resample_error = opts.pop("resample_error", False)
-            opts.update(_max_memory_option(space.interpolate, max_memory))
+            if "max_memory" not in opts:  # a row's own budget, else the worker's share
+                opts.update(_max_memory_option(space.interpolate, max_memory))
             run = interpolate_to_folder(final, meshes[0], meshes[1], F, job.n_steps, options=opts, skip=skip,
                                         frames=frames, resample=resample, resample_error=resample_error, **common)
         elif job.kind == "extrapolate":
@@ -506,7 +512,7 @@ def run_job(job: Job, out, h: str | None = None, *, max_memory: float | None = N
         else:
             weights = opts.pop("weights", None)
             run = mean_to_folder(final, list(meshes), F, weights=weights, options=opts, **common)
-    except Exception as exc:  # a job's failure is its row of the summary, never the batch's end
+    except Exception as exc:  # noqa: BLE001  a job's failure is its row of the summary, never the batch's end
         return _record(job, "failed", h=h, message=_one_line(exc), worker=worker)
     report = run.report if run.written else (_read_report(final) or run.report)
     status = "done" if report.get("success", True) else "not_converged"
@@ -726,10 +732,8 @@ def _run_dask(client, jobs, todo, hashes, out, max_memory, finished, state, repo
             except Exception as exc:  # noqa: BLE001  the task itself failed: its worker died too often
                 rec = _record(jobs[k], "failed", h=hashes[k], message=_one_line(exc))
             remaining -= 1
-            try:
+            with contextlib.suppress(Exception):  # only for the running count of the display
                 n_threads = sum(client.nthreads().values())
-            except Exception:  # noqa: BLE001
-                pass
             state["running"] = min(remaining, max(n_threads, 1))
             finished(k, rec)
     finally:

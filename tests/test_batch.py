@@ -23,7 +23,7 @@ from nric.errors import NRICError
 from nric.io import save_mesh
 
 import_cli()
-from nric_cli import main as cli  # noqa: E402
+from nric_cli import main as cli
 
 SQUARE = SHARED_DATA / "simple" / "square4.ply"
 SQUARE_BENT = SHARED_DATA / "simple" / "square4_bent.ply"
@@ -332,7 +332,7 @@ def test_distance_matrix_both_orders(tmp_path):
     off = ~np.eye(3, dtype=bool)
     # W is not symmetric: the two orders differ, a little.
     assert not np.array_equal(dm.energy, dm.energy.T)
-    np.testing.assert_allclose(dm.energy, dm.energy.T, rtol=0.2)
+    np.testing.assert_allclose(dm.energy, dm.energy.T, rtol=0.05)  # measured 0.9 %
     assert np.all(dm.energy[off] > 0)
     for rec in dm.summary:
         report = json.loads((Path(rec["folder"]) / "report.json").read_text())

@@ -42,10 +42,9 @@ class Cluster:
         self.client = distributed.Client(self.address, timeout=60)
 
     def start(self, name, *argv):
-        log = open(self.tmp_path / f"{name}.log", "w")
-        self.procs[name] = subprocess.Popen([sys.executable, "-m", "dask", *argv], env=self.env, stdout=log,
-                                            stderr=subprocess.STDOUT, start_new_session=True)
-        log.close()
+        with open(self.tmp_path / f"{name}.log", "w") as log:
+            self.procs[name] = subprocess.Popen([sys.executable, "-m", "dask", *argv], env=self.env, stdout=log,
+                                                stderr=subprocess.STDOUT, start_new_session=True)
         return self.procs[name]
 
     def add_worker(self, name):
