@@ -389,3 +389,32 @@ def test_a_second_attempt_keeps_the_first_result(tmp_path):
     second = batch.run_job(job, out)
     assert second["status"] == "skipped" and second["path_energy"] == first["path_energy"]
     assert mtimes(out) == before
+
+
+# =========================================================================== display and documentation
+def test_progress_line_on_a_terminal(monkeypatch, capsys):
+    from nric_cli.commands_batch import _BatchProgress
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    progress = _BatchProgress(True)
+    progress({"total": 8, "done": 3, "failed": 1, "skipped": 2, "running": 2, "elapsed_s": 12.0, "left_s": 9.6})
+    progress.close()
+    err = capsys.readouterr().err
+    assert err.startswith("\rbatch: 6/8  done 3  failed 1  skipped 2  running 2") and "about 10 s left" in err
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: False)
+    quiet = _BatchProgress(True)  # not a terminal: no status line
+    quiet({"total": 1, "done": 1, "failed": 0, "skipped": 0, "running": 0, "elapsed_s": 1.0, "left_s": 0.0})
+    assert capsys.readouterr().err == ""
+
+
+def test_readme_names_every_flag_of_batch():
+    import re
+
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    subparsers = next(a for a in cli.build_parser()._actions if a.choices and "batch" in a.choices)
+    flags = sorted({s for a in subparsers.choices["batch"]._actions for s in a.option_strings} - {"-h", "--help"})
+    assert "--all-pairs" in flags and "--scheduler" in flags
+    section = readme.split("### `nric batch")[1].split("\n### ")[0]
+    missing = [f for f in flags if f not in ("-v", "--verbose", "-q", "--quiet")
+               and not re.search(rf"(?<![\w-]){re.escape(f)}(?![\w-])", section)]
+    assert not missing, f"flags of nric batch missing from its README section: {missing}"
