@@ -1,13 +1,20 @@
-"""Many frames: the KKT-Newton path solve with the direct whole-path factor against PCG + V-cycle in time.
+"""The frames study (issue 17, item 7): the KKT-Newton path solve at K = 4, 8, 16, 32 by linear solver and start.
 
-    python benchmarks/bench_frames.py [--case finger] [--steps 4,8,16] [--solvers direct,multigrid]
-                                      [--skip-direct-above 16] [--timeout 1800]
+    python benchmarks/bench_frames.py [--case finger|limb|plate121|plate4SD] [--steps 4,8,16,32]
+                                      [--variants direct,multigrid,auto,auto+multilevel]
+                                      [--skip-direct-above 16] [--timeout 1800] [--plot]
 
-Every (K, linear solver) runs in a fresh single-threaded process of its own (``common.isolated``), so the peak
-resident memory is that run's alone (it includes the interpreter, numpy, torch: about 0.3-0.4 GB). Columns:
-wall time of the whole ``interpolate`` call, peak memory, Newton iterations, KKT matrices factorised, M^-1
-solves (``n_inner_iterations``), PCG iterations in total, per Newton step and per solve, path energy and its
-relative difference to the direct solver's, max |G|. Writes benchmarks/results/bench_frames.csv.
+A variant is a linear solver (``direct``: the whole-path factor; ``multigrid``: PCG + V-cycle in time; ``auto``:
+the library's choice, :mod:`nric.linear_plan`) with an optional ``+multilevel`` start (:mod:`nric.multilevel`).
+Every (K, variant) runs in a fresh single-threaded process of its own (``common.isolated``), so the peak resident
+memory is that run's alone (it includes the interpreter, numpy, torch: about 0.3-0.4 GB), and the variants of one K
+run one after the other in one invocation (side by side). Columns: wall time of the whole ``interpolate`` call,
+peak memory, the linear solver that ran, Newton iterations, KKT matrices factorised, M^-1 solves
+(``n_inner_iterations``), PCG iterations in total, per Newton step and per solve, the multilevel start's seconds,
+path energy and its relative difference to the direct solver's, max |G|. At the end, per variant, the exponents of
+wall time and peak memory fitted against K (log-log least squares over the K that ran). ``limb``: the stress
+suite's 5186-vertex capsule, its limb bent 120 degrees (generated). Writes benchmarks/results/bench_frames.csv
+(``--csv``), the fits to ``..._fit.csv`` and, with ``--plot``, ``....png``.
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # single-threaded (the subprocesses inherit it)
 os.environ.setdefault("NRIC_CACHE_DIR", "off")  # cold solves: the METIS orderings are part of the cost
 
-from benchmarks.common import SHARED, isolated, print_table, write_csv  # noqa: E402
+from benchmarks.common import SHARED, fit_exponent, isolated, print_table, write_csv  # noqa: E402
 
 CASES = {
     "finger": ("finger/finger0.ply", "finger/finger1.ply"),
@@ -33,68 +40,125 @@ CASES = {
 }
 
 
-def run_one(case: str, K: int, linear_solver: str) -> dict:
-    """One interpolation (in the calling process); the numbers of the table."""
-    from nric.geodesic import interpolate
+def _meshes(case: str):
     from nric.io import load_mesh
 
+    if case == "limb":
+        import numpy as np
+
+        from nric import shapes
+
+        V, F = shapes.capsule(64, 82, radius=0.2, length=3.0)  # tests/stress/cases.py limb_case(64, 82)
+        return V, shapes.bend_limb(V, np.deg2rad(120.0), joint=1.6, width=0.6), F
     a, b = CASES[case]
     A, F = load_mesh(SHARED / a)
     B, _ = load_mesh(SHARED / b)
+    return A, B, F
+
+
+def run_one(case: str, K: int, variant: str) -> dict:
+    """One interpolation (in the calling process); the numbers of the table."""
+    from nric.geodesic import interpolate
+
+    linear_solver, _, start = variant.partition("+")
+    A, B, F = _meshes(case)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         t0 = time.perf_counter()
-        r = interpolate(A, B, F, K, linear_solver=linear_solver)
+        r = interpolate(A, B, F, K, linear_solver=linear_solver, start=start or "linear")
         wall = time.perf_counter() - t0
     stats = r.solver_result.stats
-    return {"case": case, "K": K, "linear_solver": r.settings.get("linear_solver", linear_solver),
+    return {"case": case, "K": K, "variant": variant, "linear_solver": r.settings.get("linear_solver", linear_solver),
             "wall_s": wall, "setup_s": r.wall_time_s["setup"], "optimisation_s": r.wall_time_s["optimisation"],
             "newton_steps": int(r.iterations), "factorizations": int(r.n_factorizations),
             "solves": int(stats.n_inner_iterations), "pcg_iterations": int(stats.n_krylov_iterations),
+            "multilevel_s": r.settings.get("start_multilevel", {}).get("seconds", 0.0),
             "path_energy": float(r.path_energy), "max_G": float(r.max_integrability_violation),
             "success": bool(r.success),
             "time_levels": "-".join(str(k) for k in r.settings.get("linear_solver_stats", {}).get("time_levels", []))}
 
 
+def _fits(rows):
+    """Per variant: the exponents of wall time and peak memory in K over the rows that ran."""
+    out = []
+    for variant in dict.fromkeys(r["variant"] for r in rows):
+        done = [r for r in rows if r["variant"] == variant and "wall_s" in r]
+        Ks = [r["K"] for r in done]
+        out.append({"variant": variant, "K": ",".join(map(str, Ks)),
+                    "wall_exponent": fit_exponent(Ks, [r["wall_s"] for r in done]),
+                    "memory_exponent": fit_exponent(Ks, [r["peak_rss_GB"] for r in done]),
+                    "wall_exponent_K>=8": fit_exponent([k for k in Ks if k >= 8],
+                                                       [r["wall_s"] for r in done if r["K"] >= 8])})
+    return out
+
+
+def _plot(rows, path: Path, case: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for variant in dict.fromkeys(r["variant"] for r in rows):
+        done = [r for r in rows if r["variant"] == variant and "wall_s" in r]
+        Ks = [r["K"] for r in done]
+        axes[0].loglog(Ks, [r["wall_s"] for r in done], "o-", label=variant)
+        axes[1].loglog(Ks, [r["peak_rss_GB"] for r in done], "o-", label=variant)
+    for ax, label in zip(axes, ("wall time [s]", "peak memory [GB]")):
+        ax.set_xlabel("K (steps)")
+        ax.set_ylabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend()
+    fig.suptitle(f"{case}: KKT-Newton path solve by linear solver and start (one thread)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--case", default="finger", choices=tuple(CASES))
-    ap.add_argument("--steps", default="4,8,16")
-    ap.add_argument("--solvers", default="direct,multigrid")
+    ap.add_argument("--case", default="finger", choices=(*CASES, "limb"))
+    ap.add_argument("--steps", default="4,8,16,32")
+    ap.add_argument("--variants", "--solvers", dest="variants", default="direct,multigrid,auto,auto+multilevel")
     ap.add_argument("--skip-direct-above", type=int, default=16,
                     help="no direct runs above this K (finger K = 32: about 7 GB and 13 minutes extrapolated)")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per run")
     ap.add_argument("--csv", type=Path, default=ROOT / "benchmarks" / "results" / "bench_frames.csv")
+    ap.add_argument("--plot", action="store_true", help="also write the plot (matplotlib) beside the CSV")
     args = ap.parse_args(argv)
     rows = []
     for K in [int(k) for k in args.steps.split(",")]:
         reference = None
-        for solver in args.solvers.split(","):
-            if solver == "direct" and K > args.skip_direct_above:
+        for variant in args.variants.split(","):
+            if variant.startswith("direct") and K > args.skip_direct_above:
                 continue
             try:
-                row, rss = isolated("benchmarks.bench_frames.run_one", args.case, K, solver, timeout=args.timeout)
+                row, rss = isolated("benchmarks.bench_frames.run_one", args.case, K, variant, timeout=args.timeout)
                 row["peak_rss_GB"] = rss / 2**30
             except Exception as exc:  # reported in the table: one failed run must not end the benchmark
-                row = {"case": args.case, "K": K, "linear_solver": solver, "error": str(exc)[:200]}
+                row = {"case": args.case, "K": K, "variant": variant, "error": str(exc)[:200]}
             if "path_energy" in row:
                 steps, solves = max(row["newton_steps"], 1), max(row["solves"], 1)
                 row["pcg_per_step"] = row["pcg_iterations"] / steps
                 row["pcg_per_solve"] = row["pcg_iterations"] / solves
-                if solver == "direct":
+                if variant == "direct":
                     reference = row["path_energy"]
                 if reference is not None:
                     row["rel_energy_vs_direct"] = abs(row["path_energy"] - reference) / reference
             rows.append(row)
-            print_table(f"{args.case}: KKT-Newton, direct vs PCG + V-cycle in time (so far)", rows[-1:],
-                        list(rows[-1]))
+            print_table(f"{args.case}: (so far)", rows[-1:], list(rows[-1]))
             write_csv(args.csv, rows)
-    columns = ["K", "linear_solver", "wall_s", "peak_rss_GB", "newton_steps", "factorizations", "solves",
-               "pcg_iterations", "pcg_per_step", "pcg_per_solve", "path_energy", "rel_energy_vs_direct", "max_G",
-               "success"]
-    print_table(f"{args.case}: KKT-Newton path solve, direct whole-path factor vs PCG + V-cycle in time "
-                "(single-threaded; times from a shared machine)", rows, columns)
-    print(f"\nwritten {args.csv}")
+    columns = ["K", "variant", "linear_solver", "wall_s", "peak_rss_GB", "newton_steps", "factorizations", "solves",
+               "pcg_iterations", "pcg_per_step", "pcg_per_solve", "multilevel_s", "path_energy",
+               "rel_energy_vs_direct", "max_G", "success"]
+    print_table(f"{args.case}: KKT-Newton path solve by linear solver and start (single-threaded; one run, side by "
+                "side)", rows, columns)
+    fits = _fits(rows)
+    print_table(f"{args.case}: exponents fitted in K", fits, list(fits[0]) if fits else [])
+    fit_csv = args.csv.with_name(args.csv.stem + "_fit.csv")
+    write_csv(fit_csv, fits)
+    if args.plot:
+        _plot(rows, args.csv.with_suffix(".png"), args.case)
+    print(f"\nwritten {args.csv}, {fit_csv}" + (f", {args.csv.with_suffix('.png')}" if args.plot else ""))
 
 
 if __name__ == "__main__":
