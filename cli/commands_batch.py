@@ -44,9 +44,9 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--all-pairs", type=Path, default=None, metavar="FOLDER",
                    help="every pair of the meshes in FOLDER (one connectivity): both orders i -> j and j -> i "
                         "(W is not symmetric) unless --symmetric")
-    p.add_argument("--steps", "-K", dest="steps", type=int, default=None,
+    p.add_argument("--steps", "-K", dest="steps", type=int, default=None, metavar="K",
                    help="number of segments K (for --all-pairs; for a table, the K of rows without one)")
-    p.add_argument("--out", "-o", dest="out", type=Path, required=True, help="batch output folder")
+    p.add_argument("--out", "-o", dest="out", type=Path, required=True, metavar="DIR", help="batch output folder")
     p.add_argument("--symmetric", action="store_true",
                    help="with --all-pairs: solve i -> j for i < j only and mirror the matrices (half the jobs)")
     p.add_argument("--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
