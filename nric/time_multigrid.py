@@ -312,16 +312,20 @@ class TimeMultigridSolver:
 
     # ------------------------------------------------------------------ pattern and ordering
     def _set_pattern(self, M, J, old=None):
-        """The union over all blocks of ``M``'s structure (both off-diagonal orientations), the identity, and the
+        """The union of ``M``'s block structures (both off-diagonal orientations), the identity, and the
         products of ``J``'s block patterns (the coarse penalties ``J_c^T J_c`` average every fine block's rows);
         with it the shared ordering, and fresh block solvers."""
         nb, nf, mb = self.layout
+        # Every inner shape of a path has the same unknowns, energy terms and constraints, so the first two
+        # block rows hold every block pattern (diagonal, upper and lower): reading only them keeps the set-up
+        # from growing with K. A later matrix with an entry outside is analysed again (factorize, _blocks).
+        M = sp.csr_matrix(M)[: nf * min(nb, 2)]
         br, bc, key, _ = _local_keys(M, nf)
         near = np.abs(bc - br) <= 1
         rows, cols = np.divmod(key[near], nf)
         keys = [rows * nf + cols, cols * nf + rows, np.arange(nf, dtype=np.int64) * (nf + 1)]
         if J is not None and J.shape[0]:
-            jr, jc, jkey, _ = _local_keys(J, nf, mb)
+            jr, jc, jkey, _ = _local_keys(sp.csr_matrix(J)[: mb * min(nb, 2)], nf, mb)
             lr, lc = np.divmod(jkey, nf)
             ones = sp.csr_matrix((np.ones(len(lr)), (lr, lc)), shape=(mb, nf))
             ones.sum_duplicates()
