@@ -34,7 +34,8 @@ def time_levels(n_steps: int, coarsest: int = COARSEST) -> list[int]:
 
 
 def multilevel_start(solve, zA, zB, n_steps: int, coarsest: int = COARSEST):
-    """The start path ``(n_steps + 1, 2E)`` and a summary.
+    """``(Z, lam, info)``: the start path ``(n_steps + 1, 2E)``, its multipliers (the full problem's layout:
+    ``n_steps - 1`` blocks of one shape's constraints; None where a solve reported none) and a summary.
 
     ``solve(z_start, z_end, K)`` returns ``(Z, result)``: the NRIC path of ``K`` steps between two NRIC vectors
     (solved from the linear blend, the caller's energy, region and solver) and the solver's result. A coarse or
@@ -44,26 +45,48 @@ def multilevel_start(solve, zA, zB, n_steps: int, coarsest: int = COARSEST):
     levels = time_levels(n_steps, coarsest)
     if len(levels) == 1:
         t = (np.arange(n_steps + 1) / n_steps)[:, None]
-        return (1 - t) * zA + t * zB, {"levels": levels, "note": "no coarser level (K <= 4 or odd): linear blend",
-                                       "seconds": time.perf_counter() - t0}
+        return (1 - t) * zA + t * zB, None, {"levels": levels, "seconds": time.perf_counter() - t0,
+                                             "note": "no coarser level (K <= 4 or odd): linear blend"}
     K0 = levels[-1]
     Z, result = solve(zA, zB, K0)
     info = {"levels": levels, "coarse_iterations": int(result.stats.n_iterations), "midpoints": 0,
             "midpoint_iterations": 0, "unconverged": int(not result.success), "fallbacks": 0}
     Z = _finite_or_blend(Z, zA, zB, info)
+    lam = _multipliers(result, K0 - 1)
     for Kf in reversed(levels[:-1]):  # loop over time levels, coarse to fine
         fine = np.empty((Kf + 1, Z.shape[1]))
         fine[0::2] = Z
+        fine_lam = None if lam is None else np.empty((Kf - 1, lam.shape[1]))
+        if fine_lam is not None:
+            # A coarse shape's equation is K (d2 W(prev, z) + d1 W(z, next)), a second difference of the path
+            # to leading order: its neighbours half as far away divide it by 4, twice the factor K multiplies it
+            # by 2, so its multipliers halve (measured on the plate: 1.95-1.99 between the two).
+            fine_lam[1::2] = lam / 2
         for j in range(len(Z) - 1):  # loop over coarse segments (path steps)
             mid, r = solve(Z[j], Z[j + 1], 2)
             mid = _finite_or_blend(mid, Z[j], Z[j + 1], info)
             fine[2 * j + 1] = mid[1]
+            mid_lam = _multipliers(r, 1)
+            if fine_lam is not None and mid_lam is not None and mid_lam.shape[1] == fine_lam.shape[1]:
+                # Exact for a midpoint: the fine equation of shape 2j+1 is the two-step problem's, scaled by K / 2.
+                fine_lam[2 * j] = Kf / 2 * mid_lam[0]
+            else:
+                fine_lam = None
             info["midpoints"] += 1
             info["midpoint_iterations"] += int(r.stats.n_iterations)
             info["unconverged"] += int(not r.success)
-        Z = fine
+        Z, lam = fine, fine_lam
     info["seconds"] = time.perf_counter() - t0
-    return Z, info
+    info["multipliers"] = lam is not None
+    return Z, (None if lam is None else lam.reshape(-1)), info
+
+
+def _multipliers(result, n_inner):
+    """The solver's multipliers as ``(n_inner, m_shape)``, or None (no constraints, none reported)."""
+    lam = getattr(result, "lam", None)
+    if lam is None or len(lam) == 0 or len(lam) % n_inner or not np.all(np.isfinite(lam)):
+        return None
+    return np.asarray(lam, np.float64).reshape(n_inner, -1)
 
 
 def _finite_or_blend(Z, za, zb, info):

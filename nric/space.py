@@ -541,9 +541,10 @@ class _Job:
             else:
                 # On annuli and tori the NRIC path is only the start of the refinement in positions below: a
                 # looser tolerance there is enough (the refinement decides the accuracy).
+                lam0 = getattr(self, "lam0", None)
                 self.sres = _run_solver(problem, x0, self.solver, self.tol, self.max_iter, self.spd_backend,
                                         self.callback, self.max_time, start_only=not topo.simply_connected,
-                                        spd=spd)
+                                        spd=spd, lam0=lam0 if lam0 is not None and len(lam0) == problem.m else None)
                 x = self.sres.x
                 self.success, self.message = self.sres.success, self.sres.message
                 if getattr(spd, "wants_constraints", False):
@@ -584,7 +585,7 @@ class _Job:
                                      spd=spd)
             return problem.path(result.x).numpy(), result
 
-        Z, info = multilevel_start(solve, self.zA, self.zB, self.K)
+        Z, self.lam0, info = multilevel_start(solve, self.zA, self.zB, self.K)
         s["start_multilevel"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in info.items()}
         return Z
 
@@ -751,7 +752,7 @@ def _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, coo
 
 
 def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time=None, start_only=False,
-                spd=None):
+                spd=None, lam0=None):
     """The solve of an NRIC shape problem. A numerical failure mid-solve ends it inside the solver, at its best
     iterate with the statistics and history so far; only one before the first iterate (the start's own
     evaluation) gets here, and returns the start. Anything else (ZeroDivisionError, IndexError, an
@@ -763,6 +764,8 @@ def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback, max_t
     kwargs = {"max_time": max_time}
     if spd is not None:
         kwargs["spd"] = spd
+    if lam0 is not None and solver == "kkt":
+        kwargs["lam0"] = lam0
     if start_only:
         kwargs.update(tol_constraint=1e-8, tol_optimality=1e-5)
     if tol is not None:

@@ -41,14 +41,14 @@ def test_refinement_puts_midpoints_between_coarse_nodes():
         return (1 - t) * za + t * zb, Result()
 
     za, zb = np.zeros(3), np.array([1.0, 2.0, 3.0])
-    Z, info = multilevel_start(solve, za, zb, 16)
+    Z, _, info = multilevel_start(solve, za, zb, 16)
     t = (np.arange(17) / 16)[:, None]
     np.testing.assert_allclose(Z, (1 - t) * za + t * zb, atol=1e-15)
     # levels 16 <- 8 <- 4: 4 solved in full, 4 midpoints for 8, 8 for 16
     assert calls[0] == 4 and calls.count(2) == info["midpoints"] == 4 + 8
     assert info["levels"] == [16, 8, 4] and info["fallbacks"] == 0
     calls.clear()
-    Z, info = multilevel_start(solve, za, zb, 7)  # odd: no coarser level, no solve at all
+    Z, lam, info = multilevel_start(solve, za, zb, 7)  # odd: no coarser level, no solve at all
     assert not calls and "linear blend" in info["note"]
     np.testing.assert_allclose(Z, (1 - (np.arange(8) / 7)[:, None]) * za + (np.arange(8) / 7)[:, None] * zb)
 
