@@ -85,3 +85,37 @@ def test_multilevel_is_for_the_geodesic_method():
     with pytest.raises(NRICError, match="start='multilevel' applies to method='geodesic'"):
         check_interpolate_options(8, method="nodal", start="multilevel")
     check_interpolate_options(8, start="multilevel")
+
+
+def test_carried_multipliers_are_the_fine_problems_at_the_midpoints():
+    """A midpoint's multipliers are its two-step problem's scaled by K / 2, exactly (they satisfy the fine
+    stationarity of that shape); a coarse shape's, halved, are close to the fine least-squares ones."""
+    import scipy.sparse.linalg as sla
+
+    from nric.coords import to_nric
+    from nric.geodesic import start_path
+    from nric.space import _run_solver
+
+    A, B, F = _plate()
+    space = ShapeSpace(F, n_vertices=len(A))
+    w = space.resolve_weight(A, B)["bending_weight"]
+    zA, zB = to_nric(A, space.topo), to_nric(B, space.topo)
+
+    def solve(za, zb, K):
+        problem = space.path_problem(za, zb, K, bending_weight=w)
+        result = _run_solver(problem, problem.x_from_path(start_path(za, zb, K, "linear")), "kkt", None, None,
+                             "auto", None)
+        return problem.path(result.x).numpy(), result
+
+    K = 8
+    Z, lam, info = multilevel_start(solve, zA, zB, K)
+    assert info["multipliers"] and lam.shape == (K - 1) * (len(lam) // (K - 1),)
+    problem = space.path_problem(zA, zB, K, bending_weight=w)
+    x = problem.x_from_path(Z)
+    _, g = problem.objective(x, 1)
+    _, J = problem.constraints(x, 1)
+    exact = sla.lsqr(J.T, g, atol=1e-14, btol=1e-14, iter_lim=20000)[0].reshape(K - 1, -1)
+    carried = lam.reshape(K - 1, -1)
+    for k in range(K - 1):
+        error = np.linalg.norm(carried[k] - exact[k]) / np.linalg.norm(exact[k])
+        assert error <= (1e-8 if k % 2 == 0 else 0.05), (k, error)  # inner index 2j: the midpoint 2j + 1
