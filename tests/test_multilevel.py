@@ -109,8 +109,8 @@ def test_carried_multipliers_are_the_fine_problems_at_the_midpoints():
 
     K = 8
     Z, lam, info = multilevel_start(solve, zA, zB, K)
-    assert info["multipliers"] and lam.shape == (K - 1) * (len(lam) // (K - 1),)
     problem = space.path_problem(zA, zB, K, bending_weight=w)
+    assert info["multipliers"] and lam.shape == (problem.m,)
     x = problem.x_from_path(Z)
     _, g = problem.objective(x, 1)
     _, J = problem.constraints(x, 1)
