@@ -94,7 +94,7 @@ def check_interpolate_options(n_steps, *, method="geodesic", solver="kkt", start
             raise NRICError(f"start must be one of {STARTS} or an array of frames, got {start!r}")
     elif method == "linear":
         raise NRICError("start frames apply to method='geodesic' or 'nodal'; method='linear' has no start")
-    if start == "multilevel" and method != "geodesic":
+    if isinstance(start, str) and start == "multilevel" and method != "geodesic":
         raise NRICError(f"start='multilevel' applies to method='geodesic' only, got method={method!r}")
     if isometric and method != "geodesic":
         raise NRICError(f"isometric=True applies to method='geodesic' only, got method={method!r}")
