@@ -200,9 +200,9 @@ def _job_from_row(row: dict, index: int, base: Path | None, defaults: dict) -> J
         if kind not in KINDS:
             raise NRICError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
 
-        def resolve(p):
+        def resolve(p):  # absolute: the workers of a scheduler need not share this process's folder
             path = Path(str(p).strip()).expanduser()
-            return str(path if path.is_absolute() or base is None else base / path)
+            return os.path.abspath(path if path.is_absolute() or base is None else base / path)
 
         a, b, meshes = cells.pop("a", None), cells.pop("b", None), cells.pop("meshes", None)
         if kind == "mean":
@@ -292,10 +292,9 @@ def read_jobs(path, *, defaults=None) -> list[Job]:
     :func:`nric.interpolate` (``method``, ``solver``, ``start``, ``bending_weight``, ``bending_ratio``, ``mu``,
     ``lambda``, ``tol``, ``max_iter``, ``max_time``, ``skip_tol``, ``skip_rings``, ``isometric``,
     ``linear_solver``, ``max_memory``, ``full``, ``frames``, ``resample``, ``resample_error``, ``degenerate_tol``,
-    ``format``), of
-    extrapolate (``tol_constraint``) or mean (``weights``, separated by ``;``, ``placement``). Empty cells take
-    the default; relative paths are relative to the CSV file's folder. ``defaults``: values for every row (a
-    cell overrides them).
+    ``format``), of extrapolate (``tol_constraint``) or mean (``weights``, separated by ``;``, ``placement``).
+    Empty cells take the default; relative paths are relative to the CSV file's folder (and made absolute).
+    ``defaults``: values for every row (a cell overrides them).
     """
     path = Path(path)
     text = path.read_text()
