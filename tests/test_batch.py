@@ -423,8 +423,8 @@ def test_readme_names_every_flag_of_batch():
 def test_one_shape_space_per_connectivity_across_jobs(tmp_path, monkeypatch):
     monkeypatch.setattr(batch, "_SPACES", None)
     paths = make_meshes(tmp_path / "m", [0.05, 0.1, 0.2])
-    rows = [{"a": paths[0], "b": paths[k], "K": 2} for k in (1, 2)] + [{"a": SQUARE, "b": SQUARE_BENT, "K": 2},
-                                                                      {"a": paths[0], "b": paths[2], "K": 2, "mu": 2, "out": "mu2"}]
+    rows = [{"a": paths[0], "b": paths[k], "K": 2} for k in (1, 2)]
+    rows += [{"a": SQUARE, "b": SQUARE_BENT, "K": 2}, {"a": paths[0], "b": paths[2], "K": 2, "mu": 2, "out": "mu2"}]
     recs = batch.run(rows, out=tmp_path / "out", records=True)
     assert [r["status"] for r in recs] == ["done"] * 4
     assert len(batch._SPACES) == 3  # the grids, the squares, the grids with another mu
