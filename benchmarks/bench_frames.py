@@ -104,7 +104,14 @@ def _plot(rows, path: Path, case: str) -> None:
         Ks = [r["K"] for r in done]
         axes[0].loglog(Ks, [r["wall_s"] for r in done], "o-", label=variant)
         axes[1].loglog(Ks, [r["peak_rss_GB"] for r in done], "o-", label=variant)
-    for ax, label in zip(axes, ("wall time [s]", "peak memory [GB]")):
+    Ks = sorted({r["K"] for r in rows})
+    nice = (0.25, 0.5, 1, 2, 3, 5, 10, 20, 30, 50, 100, 200, 300, 500, 1000, 2000, 5000)
+    for ax, label, key in zip(axes, ("wall time [s]", "peak memory [GB]"), ("wall_s", "peak_rss_GB")):
+        values = [r[key] for r in rows if key in r]
+        ax.set_xticks(Ks, [str(k) for k in Ks])
+        ax.minorticks_off()
+        ticks = [t for t in nice if min(values) / 1.5 <= t <= max(values) * 1.5]
+        ax.set_yticks(ticks, [f"{t:g}" for t in ticks])
         ax.set_xlabel("K (steps)")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
