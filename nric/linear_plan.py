@@ -27,8 +27,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from .memory import MemoryBudgetError, process_budget_bytes, process_memory_bytes
 
 __all__ = ["LinearSolverPlan", "plan_linear_solver", "confirm_direct"]
@@ -157,7 +155,3 @@ def confirm_direct(plan: LinearSolverPlan, spd, problem, requested: str) -> Line
     raise MemoryBudgetError(f"linear_solver={requested!r}: the whole-path factor does not fit the memory budget: "
                             f"needs {needs} (the budget: max_memory, --max-memory)")
 
-
-def predicted_peak(plan: LinearSolverPlan) -> float:
-    """The predicted peak of the chosen method, in bytes."""
-    return float(plan.predicted_peak_bytes.get(plan.choice, np.nan))
