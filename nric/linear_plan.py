@@ -57,15 +57,6 @@ class LinearSolverPlan:
                 "basis": dict(self.basis)}
 
 
-def _time_blocks(n_inner: int) -> int:
-    """Factors of the V-cycle in time: the inner shapes of every level K -> ceil(K/2) -> ... -> 2."""
-    total, Kl = n_inner, n_inner + 1
-    while Kl > 2:
-        Kl = (Kl + 1) // 2
-        total += Kl - 1
-    return total
-
-
 def _gb(x: float) -> str:
     return f"{x / 1e9:.2f} GB"
 
@@ -76,7 +67,7 @@ def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memor
     ``requested``: "auto", "direct" or "multigrid"; ``max_memory``: GB the process may reach at its peak (None:
     what it holds now plus 80 % of the available memory). Raises :class:`MemoryBudgetError` when the requested
     method, or under "auto" every method, is predicted not to fit."""
-    from .time_multigrid import TimeMultigridSolver
+    from .time_multigrid import TimeMultigridSolver, time_grids
 
     budget = process_budget_bytes(max_memory)
     nb = len(problem.free_shapes)
@@ -91,7 +82,7 @@ def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memor
     basis = {"shape_factor": "CHOLMOD symbolic analysis" if e_block is not None else "model (no CHOLMOD)"}
     if e_block is None:
         e_block = int(_MODEL_FILL_PER_ENTRY * block_pattern)
-    n_blocks = _time_blocks(nb)
+    n_blocks = sum(K - 1 for K in time_grids(nb + 1))  # the factors of every level of the V-cycle
     mg_peak = base + 8 * FACTOR_OVERHEAD * e_block * n_blocks + 8 * MULTIGRID_BLOCK_ARRAYS * block_pattern * nb
     c, a = WHOLE_PATH_FILL
     e_direct = c * e_block * max(nb, 1) ** a

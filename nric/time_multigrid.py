@@ -44,9 +44,17 @@ import scipy.sparse as sp
 from .errors import NRICError
 from .linalg import NotPositiveDefiniteError, PatternFactors, SPDSolver, nested_dissection_order
 
-__all__ = ["TimeMultigridSolver", "TimeMultigridFactor", "time_interpolation", "pcg"]
+__all__ = ["TimeMultigridSolver", "TimeMultigridFactor", "time_grids", "time_interpolation", "pcg"]
 
 _FULL_ORDERING_SIZE = 20000  # as nric.optim.sqp: METIS on every unknown from this block size on, else on groups
+
+
+def time_grids(K: int) -> list[int]:
+    """The segments of every level of the V-cycle in time: ``[K, ceil(K/2), ..., 2]`` (``[K]`` for ``K <= 2``)."""
+    grids = [int(K)]
+    while grids[-1] > 2:
+        grids.append((grids[-1] + 1) // 2)
+    return grids
 
 
 def time_interpolation(K: int, Kc: int) -> np.ndarray:
@@ -432,9 +440,7 @@ class TimeMultigridSolver:
             else:
                 Jd, jpattern, Hd = None, None, Ad
             Ho, N = Ao, np.ones(nb)
-            Kl, level = nb + 1, 0
-            while Kl > 2:
-                Kc = (Kl + 1) // 2
+            for level, (Kl, Kc) in enumerate(zip(time_grids(nb + 1), time_grids(nb + 1)[1:])):
                 W = time_interpolation(Kl, Kc)
                 Hd, Ho = _coarse_blocks(W, Hd, Ho, self._pattern.transpose)
                 if Jd is not None:
@@ -455,7 +461,6 @@ class TimeMultigridSolver:
                 levels.append(_Level(self._pattern, Acd, Ho, coarse, self.keep_blocks))
                 Ws.append(W)
                 Ks.append(Kc)
-                Kl, level = Kc, level + 1
         self.levels_used = Ks
         return TimeMultigridFactor(self, levels, Ws, nf, M, self.tol, self.max_iter)
 
