@@ -22,7 +22,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from common import ROOT, SHARED, print_table, set_threads, write_csv  # noqa: F401  (ROOT puts the repo on sys.path)
+try:  # python -m benchmarks.bench_batch, or python benchmarks/bench_batch.py (common puts the repo on sys.path)
+    from .common import SHARED, print_table, set_threads, write_csv
+except ImportError:
+    from common import SHARED, print_table, set_threads, write_csv
 
 
 def jobs(quick: bool):
