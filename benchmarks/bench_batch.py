@@ -50,10 +50,10 @@ def job_times(records, wall: float, n_workers: int) -> dict:
 
 
 def _warm_up():
-    import torch  # noqa: F401
+    import torch
 
-    import nric.batch  # noqa: F401
-    import nric.space  # noqa: F401
+    import nric.batch
+    import nric.space
 
 
 def load_average() -> float:
