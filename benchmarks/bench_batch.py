@@ -50,10 +50,10 @@ def job_times(records, wall: float, n_workers: int) -> dict:
 
 
 def _warm_up():
-    import torch
+    import importlib
 
-    import nric.batch
-    import nric.space
+    for name in ("torch", "nric.batch", "nric.space"):
+        importlib.import_module(name)
 
 
 def load_average() -> float:
