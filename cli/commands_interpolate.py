@@ -55,10 +55,11 @@ def add_parsers(subparsers) -> None:
                    help="peak memory this run may reach, in GB (default: what it holds plus 80%% of the "
                         "available memory); a linear solver predicted not to fit is not started, and when none "
                         "fits the run ends at once with exit code 2 and what each needs")
-    p.add_argument("--start", choices=("linear", "half", "least-squares", "multilevel"), default="linear",
-                   help="initial path for the geodesic solver (default: linear NRIC blend; multilevel: a coarse "
-                        "path of at most 4 steps refined by geodesic midpoints, K -> ceil(K/2) -> ... , for "
-                        "--method geodesic)")
+    p.add_argument("--start", choices=("auto", "linear", "half", "least-squares", "multilevel"), default="auto",
+                   help="initial path for the geodesic solver: linear (the linear NRIC blend), multilevel (the "
+                        "path of K/2, K/4, ... steps refined by geodesic midpoints), half, least-squares, or auto "
+                        "(default: multilevel for --solver kkt from K = 8, even, on meshes of about 2000 vertices "
+                        "and more, else linear)")
     add_energy_arguments(p, size_of="bounding-box diagonal", ratio_of="mean edge length",
                          weight_note=", so units do not change the result",
                          ratio_note=" (about 0.01 to 1 for the paper's examples)")

@@ -228,7 +228,7 @@ def interpolate(
     *,
     method: str = "geodesic",
     solver: str = "kkt",
-    start: str = "linear",
+    start: str = "auto",
     bending_weight: float | None = None,
     mu: float = 1.0,
     lam: float = 1.0,
@@ -263,8 +263,11 @@ def interpolate(
     method : {"geodesic", "linear", "nodal"}
     solver : {"kkt", "augmented-lagrangian"}
         For ``method="geodesic"``. ``"kkt"`` also solves the nodal problem (as unconstrained Newton).
-    start : {"linear", "half", "least-squares", "multilevel"} or (n_steps + 1, n_vertices, 3) array
-        Initial path for the geodesic solvers: linear blend (of NRIC for ``"geodesic"``, of positions for
+    start : {"auto", "linear", "half", "least-squares", "multilevel"} or (n_steps + 1, n_vertices, 3) array
+        Initial path for the geodesic solvers. ``"auto"`` (default): ``"multilevel"`` for ``solver="kkt"`` of
+        ``method="geodesic"`` from K = 8 (even) steps on shapes of at least 10000 unknowns (about 2000 vertices),
+        where it was measured to pay (the report's ``settings["start"]`` says which ran), ``"linear"`` otherwise;
+        linear blend (of NRIC for ``"geodesic"``, of positions for
         ``"nodal"``), the reference code's half/half start, the linear NRIC blend reconstructed by least
         squares (for ``"nodal"`` too: a start that keeps large rotations intact), ``"multilevel"``
         (``method="geodesic"``: the geodesic of at most 4 steps, refined ``K -> ceil(K/2) -> ...`` by geodesic

@@ -35,7 +35,9 @@ __all__ = ["ShapeSpace", "check_interpolate_options", "METHODS", "SOLVERS", "STA
 
 METHODS = ("geodesic", "linear", "nodal")
 SOLVERS = ("kkt", "augmented-lagrangian")
-STARTS = ("linear", "half", "least-squares", "multilevel")
+STARTS = ("auto", "linear", "half", "least-squares", "multilevel")
+# start="auto": the multilevel start from K = 8 (even) on shapes of this many unknowns, the linear blend otherwise
+MULTILEVEL_MIN_STEPS, MULTILEVEL_MIN_UNKNOWNS = 8, 10000
 LINEAR_SOLVERS = ("auto", "direct", "multigrid")  # of the KKT-Newton path solve (see _choose_linear_solver)
 
 # Restricted solves only while the free part is at most this fraction of the edges (else the full problem: the
@@ -44,7 +46,7 @@ _REGION_WORTH = 0.5
 
 
 # ---------------------------------------------------------------------------------------------- validation
-def check_interpolate_options(n_steps, *, method="geodesic", solver="kkt", start="linear", bending_weight=None,
+def check_interpolate_options(n_steps, *, method="geodesic", solver="kkt", start="auto", bending_weight=None,
                               bending_ratio=None, mu=1.0, lam=1.0, tol=None, max_iter=None, max_time=None,
                               skip_tol=None, skip_rings=None, isometric=False, linear_solver="auto",
                               max_memory=None) -> int:
@@ -424,7 +426,7 @@ class ShapeSpace:
 
     # ------------------------------------------------------------------ interpolation
     def interpolate(self, A, B, n_steps: int, *, method: str = "geodesic", solver: str = "kkt",
-                    start="linear", bending_weight: float | None = None, mu: float | None = None,
+                    start="auto", bending_weight: float | None = None, mu: float | None = None,
                     lam: float | None = None, tol: float | None = None, max_iter: int | None = None,
                     spd_backend: str | None = None, progress=None, bending_ratio: float | None = None,
                     max_time: float | None = None, skip: bool = True, skip_tol: float | None = None,
@@ -519,6 +521,8 @@ class _Job:
         problem = self.space.path_problem(zA, zB, K, bending_weight=self.settings["bending_weight"],
                                           mu=self.settings["mu"], lam=self.settings["lambda"], free=free,
                                           constraint_vertices=vertices, z_held=zA)
+        if self.start == "auto":
+            self.start = self.settings["start"] = _auto_start(self.solver, K, problem)
         if self.start_frames is not None:
             Z0 = to_nric(self.start_frames, topo)
         elif self.start == "multilevel" and problem.n > 0 and not skip_note:
@@ -639,7 +643,7 @@ class _Job:
         A, B, K = self.A, self.B, self.K
         if self.start == "frames":
             start_positions = self.start_frames
-        elif self.start == "linear":  # the classical start: linear blend of positions
+        elif self.start in ("linear", "auto"):  # the classical start: linear blend of positions
             start_positions = None
         elif self.start == "half":
             start_positions = np.repeat(B[None], K + 1, axis=0)
@@ -689,6 +693,21 @@ class _Job:
                          "reconstruction": self.t_rec - self.t_opt, "total": t_end - self.t0},
             settings=self.settings, solver_result=self.sres, step_energies_membrane=parts["membrane"].numpy(),
             step_energies_bending=parts["bending"].numpy(), history=history)
+
+
+def _auto_start(solver, n_steps, problem):
+    """``start="auto"`` of the geodesic: "multilevel" for the KKT solver from ``MULTILEVEL_MIN_STEPS`` (even) steps
+    on shapes of ``MULTILEVEL_MIN_UNKNOWNS`` unknowns, else "linear".
+
+    Measured (bench_frames, one run each, s): the 5186-vertex limb bent 120 degrees K = 8 129 -> 99.8, K = 16
+    653 -> 443; the finger K = 8 29.3 -> 29.9, K = 16 143 -> 131, K = 32 285 -> 310; on small meshes the many small
+    solves cost more than the Newton steps they save (the 121-vertex plate K = 16: 0.94 -> 1.19)."""
+    from .multilevel import time_levels
+
+    if solver != "kkt" or n_steps < MULTILEVEL_MIN_STEPS or len(time_levels(n_steps)) < 2 \
+            or problem.n_free < MULTILEVEL_MIN_UNKNOWNS:
+        return "linear"
+    return "multilevel"
 
 
 def _choose_linear_solver(requested, problem, backend="auto", max_memory=None):

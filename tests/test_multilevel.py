@@ -119,3 +119,19 @@ def test_carried_multipliers_are_the_fine_problems_at_the_midpoints():
     for k in range(K - 1):
         error = np.linalg.norm(carried[k] - exact[k]) / np.linalg.norm(exact[k])
         assert error <= (1e-8 if k % 2 == 0 else 0.05), (k, error)  # inner index 2j: the midpoint 2j + 1
+
+
+def test_auto_start_is_multilevel_where_it_was_measured_to_pay():
+    from types import SimpleNamespace
+
+    from nric.space import MULTILEVEL_MIN_UNKNOWNS, _auto_start
+
+    big, small = SimpleNamespace(n_free=MULTILEVEL_MIN_UNKNOWNS), SimpleNamespace(n_free=MULTILEVEL_MIN_UNKNOWNS - 1)
+    assert _auto_start("kkt", 8, big) == "multilevel" and _auto_start("kkt", 16, big) == "multilevel"
+    assert _auto_start("kkt", 4, big) == "linear"  # too few steps
+    assert _auto_start("kkt", 9, big) == "linear"  # odd: no coarser level
+    assert _auto_start("kkt", 16, small) == "linear"  # small shapes: the small solves cost more than they save
+    assert _auto_start("augmented-lagrangian", 16, big) == "linear"
+    A, B, F = _plate()
+    r = ShapeSpace(F, n_vertices=len(A)).interpolate(A, B, 8)  # the default start is "auto"
+    assert r.settings["start"] == "linear" and "start_multilevel" not in r.settings
