@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     set_threads(1)
     os.environ.setdefault("NRIC_NUM_THREADS", "1")
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     from nric import batch
 
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
 
         load = load_average()
         t = time.perf_counter()
-        cluster = LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        cluster = batch.local_cluster(args.workers)
         client = Client(cluster)
         client.run(_warm_up)  # as the serial run's process, the workers have imported the solver stack
         startup = time.perf_counter() - t

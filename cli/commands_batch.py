@@ -121,7 +121,7 @@ def _client(args, n_jobs: int):
             raise UserError(f"--scheduler {args.scheduler}: cannot connect ({exc})") from None
         return client, f"on the Dask scheduler {args.scheduler} ({len(client.nthreads())} workers)"
     try:
-        from distributed import Client, LocalCluster
+        from distributed import Client
     except ImportError:
         log.warning("Dask's distributed is not installed (pip install 'nric[dask]'): running the %d jobs serially "
                     "in this process", n_jobs)
@@ -132,8 +132,9 @@ def _client(args, n_jobs: int):
     from nric.memory import memory_budget_bytes
 
     budget = memory_budget_bytes(args.max_memory)
-    cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                           memory_limit=budget // n_workers, dashboard_address=None, silence_logs=logging.ERROR)
+    from nric.batch import local_cluster
+
+    cluster = local_cluster(n_workers, memory_limit=budget // n_workers, silence_logs=logging.ERROR)
     return Client(cluster), (f"on a local Dask cluster of {n_workers} single-threaded workers, "
                              f"{budget / n_workers / 1e9:.1f} GB each")
 

@@ -42,8 +42,8 @@ from pathlib import Path
 from .errors import NRICError
 
 __all__ = ["KINDS", "SUMMARY_COLUMNS", "DistanceMatrix", "Job", "all_pairs_jobs", "distance_matrix", "job_hash",
-           "jobs_from_rows", "matrix_from_records", "mesh_files", "pending", "read_jobs", "run", "run_job",
-           "write_summary"]
+           "jobs_from_rows", "local_cluster", "matrix_from_records", "mesh_files", "pending", "read_jobs", "run",
+           "run_job", "write_summary"]
 
 KINDS = ("interpolate", "mean", "extrapolate")
 MESH_SUFFIXES = (".ply", ".obj", ".off")
@@ -586,16 +586,36 @@ def _as_result(records):
 
 
 # =========================================================================== the batch
+def local_cluster(n_workers: int | None = None, memory_limit="auto", **options):
+    """A ``distributed.LocalCluster`` of single-threaded worker processes (one per core by default) set up for
+    nric's solves.
+
+    Dask's nanny starts every worker with ``MALLOC_TRIM_THRESHOLD_=65536`` (``distributed.nanny.pre-spawn-environ``),
+    which keeps glibc from raising its trim and mmap thresholds as the solver frees its large arrays, so each
+    allocation of the next iteration faults its pages in again: a finger solve (K = 4) took 7.7-8.1 s with it
+    against 6.9 s without, and 8 jobs on 2 workers ran at 1.47x the serial throughput. The workers here start
+    without it (and, as Dask's default, with one BLAS thread each; ``NRIC_NUM_THREADS`` of this process, else 1,
+    for torch)."""
+    import dask
+    from distributed import LocalCluster
+
+    environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
+    environ.pop("MALLOC_TRIM_THRESHOLD_", None)
+    environ.setdefault("NRIC_NUM_THREADS", os.environ.get("NRIC_NUM_THREADS", "1"))
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+        return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, memory_limit=memory_limit,
+                            dashboard_address=None, **options)
+
+
 def _connect(client):
     """``(client, owned)``: a ``distributed.Client`` for ``client`` (a Client, a scheduler address, or
-    ``"local"``: a local cluster of one single-threaded worker process per core)."""
+    ``"local"``: :func:`local_cluster`, one single-threaded worker process per core)."""
     if client is None or not isinstance(client, str):
         return client, False
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     if client == "local":
-        cluster = LocalCluster(threads_per_worker=1, processes=True, dashboard_address=None)
-        return Client(cluster), True
+        return Client(local_cluster()), True
     return Client(client), True
 
 
