@@ -167,7 +167,8 @@ def build_parser() -> ArgumentParser:
 
 
 def configure_torch_threads() -> int:
-    """Set torch's intra-op threads from ``$NRIC_NUM_THREADS`` (default 1) and return the number.
+    """Set torch's intra-op threads, and the BLAS threads of libraries not loaded yet, from ``$NRIC_NUM_THREADS``
+    (default 1) and return the number.
 
     Small tensor operations run faster single-threaded on small machines; call this at the start of every
     handler that computes with torch.
@@ -179,6 +180,11 @@ def configure_torch_threads() -> int:
         n_threads = 0
     if n_threads < 1:
         raise UserError(f"{THREADS_ENV} must be a positive integer, got {raw!r}")
+    # The BLAS that CHOLMOD calls (cvxopt's OpenBLAS, loaded at the first factorisation, after this) reads these
+    # when it loads; a variable the user set is kept. Two BLAS threads did not pay (finger K = 8: 25.0 s against
+    # 25.3 s with one) and cost at K = 4 (7.1 s against 6.8 s).
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, str(n_threads))
     import torch
 
     torch.set_num_threads(n_threads)
