@@ -164,8 +164,8 @@ class TimeMultigridFactor:
     ``tol``: relative residual ``|b - M x| / |b|`` at which :meth:`solve` stops (the caller sets it to what
     its outer iteration needs; :func:`nric.optim.sqp._solve_kkt` sets ``max(rtol / 10, 1e-12)``)."""
 
-    def __init__(self, owner, levels, Ws, nf, M, tol, max_iter):
-        self._owner, self.levels, self.Ws, self.nf, self.M = owner, levels, Ws, nf, M
+    def __init__(self, owner, levels, Ws, nf, tol, max_iter):
+        self._owner, self.levels, self.Ws, self.nf = owner, levels, Ws, nf
         self.tol, self.max_iter = tol, max_iter
         self.n_solves = 0
         self.n_iterations = 0  # PCG iterations over all solves with this factor
@@ -193,12 +193,17 @@ class TimeMultigridFactor:
         r = np.asarray(r, np.float64)
         return self._cycle(0, r.reshape(self.levels[0].nb, self.nf)).reshape(-1)
 
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        """``M x`` from the fine level's blocks."""
+        fine = self.levels[0]
+        return fine.matvec(np.asarray(x, np.float64).reshape(fine.nb, self.nf)).reshape(-1)
+
     # --------------------------------------------------------------------- solve
     def solve(self, b: np.ndarray) -> np.ndarray:
         """``x`` with ``|b - M x| <= tol |b|``; :class:`NotPositiveDefiniteError` if CG meets ``p^T M p <= 0``."""
         b = np.asarray(b, np.float64)
         self.n_solves += 1
-        x, iterations = pcg(self.M, b, self.precondition, self.tol, self.max_iter)
+        x, iterations = pcg(self.matvec, b, self.precondition, self.tol, self.max_iter)
         self.n_iterations += abs(iterations)
         self._owner.n_krylov_iterations += abs(iterations)
         if iterations < 0:
@@ -208,8 +213,8 @@ class TimeMultigridFactor:
 
 
 def pcg(M, b, precondition, tol, max_iter):
-    """Preconditioned CG from zero for SPD ``M``; ``(x, iterations)``, iterations negative if ``max_iter``
-    was reached before ``|r| <= tol |b|`` (the recursively updated residual).
+    """Preconditioned CG from zero for SPD ``M`` (a matrix, or a function giving ``M p``); ``(x, iterations)``,
+    iterations negative if ``max_iter`` was reached before ``|r| <= tol |b|`` (the recursively updated residual).
 
     Raises :class:`NotPositiveDefiniteError` when a search direction has ``p^T M p <= 0``: that proves ``M``
     is not positive definite (the inertia test the direct solver's Cholesky gives for free)."""
@@ -223,7 +228,7 @@ def pcg(M, b, precondition, tol, max_iter):
     p = z
     target = tol * b_norm
     for it in range(1, max_iter + 1):
-        q = M @ p
+        q = M(p) if callable(M) else M @ p
         curvature = float(p @ q)
         if not curvature > 0:  # also NaN
             raise NotPositiveDefiniteError(f"PCG: p^T M p = {curvature:.3e} <= 0 at iteration {it}: "
@@ -282,7 +287,7 @@ class TimeMultigridSolver:
         self._pattern = None
         self._factors = None  # PatternFactors: (level, block) -> factor, one structure and ordering for all
         self._block_map = None  # where the entries of the last M's structure go (see _blocks)
-        self.keep_blocks = False  # keep every level's diagonal blocks as matrices too (tests; more memory)
+        self.keep_blocks = False  # keep the coarse levels' diagonal blocks as matrices too (tests; more memory)
         self._jacobian_map = None  # the same for J (see _jacobian_blocks)
 
     @classmethod
@@ -431,12 +436,15 @@ class TimeMultigridSolver:
             blocks = self._blocks(M)
         Ad, Ao = blocks
         factors = [self._factor(0, k, Ad[k]) for k in range(nb)]  # raises: a principal submatrix of M
-        levels, Ws, Ks = [_Level(self._pattern, Ad, Ao, factors, self.keep_blocks)], [], [nb + 1]
+        # The fine level keeps its diagonal blocks (views of the block data the level holds anyway): CG multiplies
+        # by M through them, so M itself is not kept (finger K = 32: 19M entries, 0.23 GB).
+        levels, Ws, Ks = [_Level(self._pattern, Ad, Ao, factors, keep_diagonal=True)], [], [nb + 1]
         if nb > 1:
             if has_J:
                 Jd, jpattern = self._jacobian_blocks(J)
-                gram = np.stack([self._gram(Jd[k], jpattern) for k in range(nb)])
-                Hd = Ad - rho * gram  # H_L's blocks (with the shift); the penalty is rebuilt per level
+                Hd = Ad.copy()  # H_L's blocks (with the shift); the penalty is rebuilt per level
+                for k in range(nb):  # loop over shapes (time), one block-sized penalty at a time
+                    Hd[k] -= rho * self._gram(Jd[k], jpattern)
             else:
                 Jd, jpattern, Hd = None, None, Ad
             Ho, N = Ao, np.ones(nb)
@@ -462,7 +470,7 @@ class TimeMultigridSolver:
                 Ws.append(W)
                 Ks.append(Kc)
         self.levels_used = Ks
-        return TimeMultigridFactor(self, levels, Ws, nf, M, self.tol, self.max_iter)
+        return TimeMultigridFactor(self, levels, Ws, nf, self.tol, self.max_iter)
 
     def _factor(self, level, k, data):
         self.n_block_factorizations += 1
