@@ -428,3 +428,21 @@ def test_one_shape_space_per_connectivity_across_jobs(tmp_path, monkeypatch):
     recs = batch.run(rows, out=tmp_path / "out", records=True)
     assert [r["status"] for r in recs] == ["done"] * 4
     assert len(batch._SPACES) == 3  # the grids, the squares, the grids with another mu
+
+
+def test_parquet_summary_holds_the_csv_rows(tmp_path):
+    """Where pyarrow is installed the summary is also Parquet, with the same rows and values as the CSV."""
+    pq = pytest.importorskip("pyarrow.parquet")
+    paths = make_meshes(tmp_path / "in", [0.1, 0.3])
+    a, b = (f"in/{p.name}" for p in paths)  # relative to the table's folder
+    table = write_table(tmp_path / "jobs.csv", [{"a": a, "b": b, "K": 2, "out": "ab"},
+                                                {"a": "in/missing.ply", "b": b, "K": 2, "out": "bad"}])
+    batch.run(table, out=tmp_path / "out", records=True)
+    rows = read_summary(tmp_path / "out")
+    parquet = pq.read_table(tmp_path / "out" / "summary.parquet").to_pylist()
+    assert [r["name"] for r in parquet] == list(rows)
+    for r in parquet:
+        assert r["status"] == rows[r["name"]]["status"]
+        if r["status"] == "done":
+            assert r["path_energy"] == pytest.approx(float(rows[r["name"]]["path_energy"]), rel=1e-12)
+    assert {r["status"] for r in parquet} == {"done", "failed"}
