@@ -489,6 +489,7 @@ class _Job:
         self.zA, self.zB = to_nric(A, self.topo), to_nric(B, self.topo)
         self.sres = self.sres2 = None
         self.linear_solver, self.max_memory = "auto", None
+        self.start_seconds = 0.0  # spent on the start's own solves (start="multilevel")
 
     def _solve_nodal(self, start_positions, max_time):
         from .nodal_path import solve_nodal_geodesic
@@ -546,8 +547,11 @@ class _Job:
                 # On annuli and tori the NRIC path is only the start of the refinement in positions below: a
                 # looser tolerance there is enough (the refinement decides the accuracy).
                 lam0 = getattr(self, "lam0", None)
+                # max_time covers the start's solves too: the full solve gets what they left
+                left = self.max_time if self.max_time is None or not self.start_seconds else \
+                    max(self.max_time - self.start_seconds, 1e-3)
                 self.sres = _run_solver(problem, x0, self.solver, self.tol, self.max_iter, self.spd_backend,
-                                        self.callback, self.max_time, start_only=not topo.simply_connected,
+                                        self.callback, left, start_only=not topo.simply_connected,
                                         spd=spd, lam0=lam0 if lam0 is not None and len(lam0) == problem.m else None)
                 x = self.sres.x
                 self.success, self.message = self.sres.success, self.sres.message
@@ -579,17 +583,21 @@ class _Job:
 
         s = self.settings
 
+        t_start = time.perf_counter()
+
         def solve(za, zb, K):
             problem = self.space.path_problem(za, zb, K, bending_weight=s["bending_weight"], mu=s["mu"],
                                               lam=s["lambda"], free=free, constraint_vertices=vertices,
                                               z_held=self.zA)
             x0 = problem.x_from_path(start_path(za, zb, K, "linear"))
+            left = None if self.max_time is None else max(self.max_time - (time.perf_counter() - t_start), 1e-3)
             with self.space.kkt_factorization(problem, self.spd_backend) as spd:
-                result = _run_solver(problem, x0, "kkt", None, None, self.spd_backend, None, None, start_only=True,
+                result = _run_solver(problem, x0, "kkt", None, None, self.spd_backend, None, left, start_only=True,
                                      spd=spd)
             return problem.path(result.x).numpy(), result
 
         Z, self.lam0, info = multilevel_start(solve, self.zA, self.zB, self.K)
+        self.start_seconds = time.perf_counter() - t_start
         s["start_multilevel"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in info.items()}
         return Z
 

@@ -135,3 +135,17 @@ def test_auto_start_is_multilevel_where_it_was_measured_to_pay():
     A, B, F = _plate()
     r = ShapeSpace(F, n_vertices=len(A)).interpolate(A, B, 8)  # the default start is "auto"
     assert r.settings["start"] == "linear" and "start_multilevel" not in r.settings
+
+
+def test_max_time_covers_the_start_solves():
+    """max_time bounds the whole solve: the coarse and midpoint solves of the start stop at it too, and the full
+    solve gets what they left (here nothing: it stops and says so)."""
+    A, B, F = _plate()
+    space = ShapeSpace(F, n_vertices=len(A))
+    from nric.errors import ConvergenceWarning
+
+    with pytest.warns(ConvergenceWarning, match="time limit"):
+        r = space.interpolate(A, B, 16, start="multilevel", max_time=1e-3)
+    info = r.settings["start_multilevel"]
+    assert info["coarse_iterations"] == 0 and info["unconverged"] == 1 + info["midpoints"]
+    assert not r.success and "time" in r.message
