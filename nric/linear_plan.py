@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 from .memory import MemoryBudgetError, process_budget_bytes, process_memory_bytes
 
-__all__ = ["LinearSolverPlan", "plan_linear_solver", "confirm_direct"]
+__all__ = ["LinearSolverPlan", "plan_linear_solver", "confirm_direct", "structure_entries"]
 
 WHOLE_PATH_FILL = (1.3, 1.8)  # factor entries ~ 1.3 * (one shape's factor entries) * (K - 1)^1.8
 DIRECT_TO_MULTIGRID_RATIO = 6.0  # auto: multigrid once the whole-path factor is this many times theirs ...
@@ -61,18 +61,26 @@ def _gb(x: float) -> str:
     return f"{x / 1e9:.2f} GB"
 
 
-def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memory=None) -> LinearSolverPlan:
+def structure_entries(H, HC, J) -> int:
+    """Stored entries of the Hessian, constraint-Hessian and Jacobian structures (``HC``, ``J`` None without
+    constraints): what the memory of a solve beyond its factors is counted in."""
+    return H.nnz + (HC.nnz if HC is not None else 0) + (J.nnz if J is not None else 0)
+
+
+def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memory=None,
+                       structures=None) -> LinearSolverPlan:
     """Choose "direct" or "multigrid" for the KKT-Newton solve of the path problem ``problem``.
 
     ``requested``: "auto", "direct" or "multigrid"; ``max_memory``: GB the process may reach at its peak (None:
-    what it holds now plus 80 % of the available memory). Raises :class:`MemoryBudgetError` when the requested
+    what it holds now plus 80 % of the available memory); ``structures``: ``problem.structure_matrices()`` where
+    the caller has them already. Raises :class:`MemoryBudgetError` when the requested
     method, or under "auto" every method, is predicted not to fit."""
     from .time_multigrid import TimeMultigridSolver, time_grids
 
     budget = process_budget_bytes(max_memory)
     nb = len(problem.free_shapes)
-    H, HC, J = problem.structure_matrices()
-    entries = H.nnz + (HC.nnz if HC is not None else 0) + (J.nnz if J is not None else 0)
+    H, HC, J = problem.structure_matrices() if structures is None else structures
+    entries = structure_entries(H, HC, J)
     base = process_memory_bytes() + BYTES_PER_ENTRY * entries
     if nb < 1:
         return LinearSolverPlan("direct", "no inner shapes", budget)

@@ -725,20 +725,22 @@ def _choose_linear_solver(requested, problem, backend="auto", max_memory=None):
     A small problem under "auto" without a budget is not sized (that would cost a per-shape ordering and
     analysis, 0.2 s on the finger, on solves that take a fraction of a second): its whole-path factor, by the
     model of :mod:`nric.linear_plan` from the structure alone, is far below every threshold."""
-    from .linear_plan import DIRECT_SMALL_BYTES, WHOLE_PATH_FILL, LinearSolverPlan, plan_linear_solver
+    from .linear_plan import (DIRECT_SMALL_BYTES, WHOLE_PATH_FILL, LinearSolverPlan, plan_linear_solver,
+                              structure_entries)
 
     nb = len(problem.free_shapes)
     if nb < 1:
         return LinearSolverPlan("direct", "no inner shapes (multigrid needs them)" if requested == "multigrid"
                                 else "no inner shapes", 0)
+    structures = None
     if requested == "auto" and max_memory is None:
-        H, HC, J = problem.structure_matrices()
-        per_shape = (H.nnz + (HC.nnz if HC is not None else 0) + (J.nnz if J is not None else 0)) / nb
+        structures = problem.structure_matrices()
+        per_shape = structure_entries(*structures) / nb
         model = 8 * 3.3 * per_shape * WHOLE_PATH_FILL[0] * nb ** WHOLE_PATH_FILL[1]
         if model < DIRECT_SMALL_BYTES / 4:
             return LinearSolverPlan("direct", f"auto: small problem (whole-path factor about {model / 1e9:.2f} GB "
                                     "by the model): direct", 0)
-    return plan_linear_solver(problem, requested, backend, max_memory)
+    return plan_linear_solver(problem, requested, backend, max_memory, structures=structures)
 
 
 def _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, coordinate_scale=None):
