@@ -108,6 +108,13 @@ class _Pattern:
     def csr(self, data: np.ndarray) -> sp.csr_matrix:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
+    def compact_csr(self, data: np.ndarray) -> sp.csr_matrix:
+        """The block of ``data`` without its zeros, in arrays of its own (a product with it gives the same bits
+        as with :meth:`csr`: only ``+ 0`` terms go)."""
+        keep = np.flatnonzero(data)
+        indptr = np.searchsorted(keep, self.indptr).astype(self.indptr.dtype)
+        return sp.csr_matrix((data[keep], self.indices[keep], indptr), shape=(self.n, self.n))
+
 
 def _local_keys(A: sp.spmatrix, nf: int, mf: int | None = None):
     """Entries of a block matrix (blocks ``mf x nf``, ``mf = nf`` by default): row block, column block, key of
@@ -127,8 +134,11 @@ class _Level:
     def __init__(self, pattern, Ad, Ao, factors, keep_diagonal=False):
         self.nb = len(Ad)
         self.factors = factors
-        # Views of the rows of Ao (no copies): memory is what the cycle needs, the factors and these blocks.
-        self.upper = [pattern.csr(Ao[k]) for k in range(self.nb - 1)]  # A_{k,k+1}
+        # The coupling blocks hold a fraction of the shared pattern (plate4SD: 12 % on the fine level, 22 % on
+        # the coarse ones; the pattern also carries the diagonal blocks' constraint terms), so they are kept
+        # compact: the products that are a third of a cycle's work cost that fraction, and the block data on
+        # the pattern (``Ao``) is freed once the hierarchy is built.
+        self.upper = [pattern.compact_csr(Ao[k]) for k in range(self.nb - 1)]  # A_{k,k+1}
         self.lower = [u.T for u in self.upper]  # A_{k+1,k} (a csc view)
         # The diagonal blocks live in their factors; kept as matrices only on request (tests, matvec).
         self.diag = [pattern.csr(Ad[k]) for k in range(self.nb)] if keep_diagonal else None
@@ -368,15 +378,21 @@ class TimeMultigridSolver:
             slot = self._pattern.slots(key[keep])
             if slot is None:
                 return None
-            # One flat position per kept entry in the stacked (diagonal k, upper k) rows: 8 bytes an entry.
-            target = (2 * br[keep] + d[keep]) * nnz + slot
+            # One flat position per kept entry in the diagonal or the upper blocks (8 bytes an entry), the
+            # two apart so that the upper ones can be freed without the diagonal ones (see _Level).
+            flat = br[keep] * nnz + slot
+            upper = d[keep] == 1
+            target = (np.flatnonzero(~upper), flat[~upper], np.flatnonzero(upper), flat[upper])
             near = None if near.all() else near
             self._block_map = (self._pattern, M.indptr.copy(), M.indices.copy(), near, keep, target)
         if near is not None and np.any(M.data[~near] != 0):
             raise NRICError("TimeMultigridSolver: the matrix is not block tridiagonal in time")
-        stacked = np.zeros((2 * nb, nnz))
-        stacked.reshape(-1)[target] = M.data[keep]
-        return stacked[0::2], stacked[1:-1:2]
+        kept = M.data[keep]
+        in_diagonal, diagonal_slot, in_upper, upper_slot = target
+        Ad, Ao = np.zeros((nb, nnz)), np.zeros((max(nb - 1, 0), nnz))
+        Ad.reshape(-1)[diagonal_slot] = kept[in_diagonal]
+        Ao.reshape(-1)[upper_slot] = kept[in_upper]
+        return Ad, Ao
 
     def _jacobian_blocks(self, J):
         """``(Jd, pattern)``: the shape blocks of the block diagonal ``J`` as data on their union pattern."""
