@@ -11,9 +11,12 @@ Two ways to solve the Newton systems of a path of ``K - 1`` inner shapes:
 symbolic analysis of one block (exact: the ``xsize`` CHOLMOD allocates), the whole-path factor first from a model
 (``WHOLE_PATH_FILL``: fitted on the finger at K = 4, 8, 16 and plate4SD at K = 14) and then, once the direct
 solver's own symbolic analysis is made, exactly (:func:`confirm_direct`). "auto" takes the direct factor while
-it is small or not much larger than the multigrid's factors together (the time crossover: equal wall time on the
-finger at K = 16, where the ratio is 6.5), and the multigrid beyond; a method that would not fit the budget is
-never started, and when neither fits, :class:`nric.memory.MemoryBudgetError` says what each needs.
+it is small or not much larger than the multigrid's factors together, and the multigrid beyond; a method that
+would not fit the budget is never started, and when neither fits, :class:`nric.memory.MemoryBudgetError` says
+what each needs. The time crossover lies between K = 4 and K = 8 (ratios 2.3 and 3.9; wall seconds, direct
+against multigrid, one thread, fresh processes): finger K = 4 6.5 / 9.1, K = 8 29.3 / 24.9; plate4SD K = 8
+9.7 / 8.7, K = 14 28.3 / 16.9; the 5186-vertex limb K = 8 132 / 84.8. Below ``DIRECT_SMALL_BYTES`` of
+whole-path factor the direct solver stays (the 121-vertex plate at K = 14: 1.1 s).
 
 The other memory of a solve (the Hessian, constraint and Jacobian values, the KKT matrix and the temporaries of
 its sums) is ``BYTES_PER_ENTRY`` per stored entry of the Hessian, constraint Hessian and Jacobian structures,
@@ -32,8 +35,10 @@ from .memory import MemoryBudgetError, process_budget_bytes, process_memory_byte
 __all__ = ["LinearSolverPlan", "plan_linear_solver", "confirm_direct", "structure_entries"]
 
 WHOLE_PATH_FILL = (1.3, 1.8)  # factor entries ~ 1.3 * (one shape's factor entries) * (K - 1)^1.8
-DIRECT_TO_MULTIGRID_RATIO = 6.0  # auto: multigrid once the whole-path factor is this many times theirs ...
-DIRECT_SMALL_BYTES = 1.0e9  # ... and more than this (small factors: the direct solve is fastest)
+# auto: multigrid once the whole-path factor is this many times theirs (the model makes the ratio a function of K:
+# 2.3 at K = 4, 2.9 at K = 6, 3.3 at K = 7, 3.9 at K = 8, 5.7 at K = 14) ...
+DIRECT_TO_MULTIGRID_RATIO = 3.0
+DIRECT_SMALL_BYTES = 0.25e9  # ... and more than this (small factors: the direct solve is fastest)
 BYTES_PER_ENTRY = 95.0  # the rest of a solve, per entry of the H, HC, J structures (see the docstring)
 MULTIGRID_BLOCK_ARRAYS = 2  # float64 arrays of one block pattern per inner shape beyond the rest (coarse levels)
 FACTOR_OVERHEAD = 1.1  # CHOLMOD's integer structure and workspace beyond the factor's values

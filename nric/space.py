@@ -737,7 +737,7 @@ def _choose_linear_solver(requested, problem, backend="auto", max_memory=None):
         structures = problem.structure_matrices()
         per_shape = structure_entries(*structures) / nb
         model = 8 * 3.3 * per_shape * WHOLE_PATH_FILL[0] * nb ** WHOLE_PATH_FILL[1]
-        if model < DIRECT_SMALL_BYTES / 4:
+        if model < DIRECT_SMALL_BYTES:
             return LinearSolverPlan("direct", f"auto: small problem (whole-path factor about {model / 1e9:.2f} GB "
                                     "by the model): direct", 0)
     return plan_linear_solver(problem, requested, backend, max_memory, structures=structures)

@@ -281,6 +281,12 @@ class TimeMultigridSolver:
     """
 
     wants_constraints = True  # factorize(M, J, rho): kkt_newton passes the constraint data along
+    # The penalty kkt_newton puts on J^T J (relative, see nric.optim.sqp.DEFAULT_RHO_RATIO), 100 times the direct
+    # factor's: the Schur iteration's preconditioner ``rho I`` then leaves few slow multiplier directions (finger
+    # K = 8: 2 instead of up to 17 MINRES iterations a step, each a PCG solve), while the blocks carry
+    # ``rho J_k^T J_k`` exactly, so PCG does not slow down. Finger K = 8 / 16: 46.3 / ~140 s -> 24.9 / 76.8 s
+    # (one Newton step more, 370 -> 136 V-cycles at K = 8); 10x: 29.1 s, 1000x: 33.1 s (10 Newton steps).
+    rho_ratio = 1e6
 
     def __init__(self, backend: str = "auto", n_blocks=None, block_size=None, constraint_block=None,
                  tol: float = 1e-12, max_iter: int = 500):
@@ -378,20 +384,21 @@ class TimeMultigridSolver:
             slot = self._pattern.slots(key[keep])
             if slot is None:
                 return None
-            # One flat position per kept entry in the diagonal or the upper blocks (8 bytes an entry), the
-            # two apart so that the upper ones can be freed without the diagonal ones (see _Level).
-            flat = br[keep] * nnz + slot
-            upper = d[keep] == 1
-            target = (np.flatnonzero(~upper), flat[~upper], np.flatnonzero(upper), flat[upper])
+            # One flat position per kept entry, diagonal block k at k * nnz, upper block k at (nb + k) * nnz (4
+            # bytes an entry where that fits int32): it is kept for every later Newton step.
+            flat = (br[keep] + nb * d[keep]) * nnz + slot
+            target = flat.astype(np.int32) if (2 * nb - 1) * nnz < 2**31 else flat
             near = None if near.all() else near
             self._block_map = (self._pattern, M.indptr.copy(), M.indices.copy(), near, keep, target)
         if near is not None and np.any(M.data[~near] != 0):
             raise NRICError("TimeMultigridSolver: the matrix is not block tridiagonal in time")
         kept = M.data[keep]
-        in_diagonal, diagonal_slot, in_upper, upper_slot = target
+        # The diagonal and upper blocks in arrays of their own, so that the upper ones can be freed without the
+        # diagonal ones (see _Level).
+        upper = target >= nb * nnz
         Ad, Ao = np.zeros((nb, nnz)), np.zeros((max(nb - 1, 0), nnz))
-        Ad.reshape(-1)[diagonal_slot] = kept[in_diagonal]
-        Ao.reshape(-1)[upper_slot] = kept[in_upper]
+        Ad.reshape(-1)[target[~upper]] = kept[~upper]
+        Ao.reshape(-1)[target[upper] - nb * nnz] = kept[upper]
         return Ad, Ao
 
     def _jacobian_blocks(self, J):

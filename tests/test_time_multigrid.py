@@ -194,7 +194,6 @@ def test_multigrid_interpolation_matches_direct(name):
     assert direct.success and mg.success
     assert abs(mg.path_energy - direct.path_energy) <= 1e-10 * direct.path_energy
     assert mg.max_integrability_violation <= 1e-9
-    assert direct.iterations <= mg.iterations <= direct.iterations + 1
     assert mg.settings["linear_solver"] == "multigrid" and direct.settings["linear_solver"] == "direct"
     stats = mg.settings["linear_solver_stats"]
     assert stats["pcg_iterations"] > 0 and stats["pcg_unconverged_solves"] == 0 and stats["time_levels"] == [8, 4, 2]
@@ -202,6 +201,30 @@ def test_multigrid_interpolation_matches_direct(name):
     assert direct.solver_result.stats.n_krylov_iterations == 0
     report = mg.report()
     assert report["settings"]["linear_solver_reason"].startswith("asked for")
+
+
+@pytest.mark.parametrize("name", ["plate", "bar"])
+def test_multigrid_steps_are_newton_steps(name):
+    """With the direct factor's penalty the inexact (PCG) steps converge like the exact ones: at most one Newton
+    step more. The multigrid's own, 100 times larger penalty takes other (equally valid) steps to the same
+    solution."""
+    from nric.geodesic import start_path
+    from nric.optim.sqp import DEFAULT_RHO_RATIO
+
+    A, B, F = _pair(name)
+    space = ShapeSpace(F, n_vertices=len(A))
+    zA, zB = to_nric(A, space.topo), to_nric(B, space.topo)
+    problem = space.path_problem(zA, zB, 8, bending_weight=space.resolve_weight(A, B, None, None)["bending_weight"])
+    x0 = problem.x_from_path(start_path(zA, zB, 8, "linear"))
+    direct = space.kkt_newton(problem, x0, warn=False)
+    same_rho = kkt_newton(problem, x0, spd=TimeMultigridSolver.for_problem(problem), rho_ratio=DEFAULT_RHO_RATIO,
+                          warn=False)
+    own_rho = kkt_newton(problem, x0, spd=TimeMultigridSolver.for_problem(problem), warn=False)
+    assert direct.success and same_rho.success and own_rho.success
+    assert direct.stats.n_iterations <= same_rho.stats.n_iterations <= direct.stats.n_iterations + 1
+    assert TimeMultigridSolver.rho_ratio > DEFAULT_RHO_RATIO
+    for res in (same_rho, own_rho):
+        assert abs(res.fun - direct.fun) <= 1e-10 * abs(direct.fun)
 
 
 def test_auto_is_direct_and_bad_names_are_refused():

@@ -42,6 +42,10 @@ from .problem import NUMERICAL_ERRORS, SolverResult, SolverStats
 
 __all__ = ["kkt_newton", "analyse_kkt"]
 
+# rho of M = H_L + rho J^T J relative to the ratio of the mean diagonals, for a direct factor of M: larger ones cost
+# the factor accuracy (finger K = 4: 17 instead of 10 iterations when rho is kept 1e4 times larger). An iterative
+# M^-1 (nric.time_multigrid) asks for its own (TimeMultigridSolver.rho_ratio).
+DEFAULT_RHO_RATIO = 1e4
 _MULTIPLIER_DAMPING = 1e-4  # relative to the mean diagonal of J J^T, see _MultiplierProjector
 _ROUNDING = 16 * np.finfo(np.float64).eps  # relative size of a predicted change that rounding can hide
 
@@ -56,7 +60,7 @@ def kkt_newton(
     max_iter: int = 100,
     max_factorizations: int | None = None,
     max_time: float | None = None,
-    rho_ratio: float = 1e4,
+    rho_ratio: float | None = None,
     max_shift_tries: int = 30,
     spd_backend: str = "auto",
     fallback: bool = True,
@@ -88,8 +92,9 @@ def kkt_newton(
         reported (``success`` then says whether the floor is within 100 times the rounding level).
     max_iter, max_factorizations, max_time : int, int, float
         Caps on Newton iterations, factorisations (default ``10 * max_iter``) and wall-clock seconds.
-    rho_ratio : float
-        ``rho`` (weight of ``J^T J``) relative to the ratio of the mean diagonals of ``H_L`` and ``J^T J``.
+    rho_ratio : float, optional
+        ``rho`` (weight of ``J^T J``) relative to the ratio of the mean diagonals of ``H_L`` and ``J^T J``;
+        default: the KKT solver's own (``spd.rho_ratio``), else 1e4 (:data:`DEFAULT_RHO_RATIO`).
     fallback : bool
         When the Newton iteration is stuck (no acceptable step after the recovery steps, or no progress for
         several iterations above the precision floor), continue from the best iterate with the augmented
@@ -140,11 +145,13 @@ class _KKTNewton:
         self.problem, self.callback = problem, callback
         self.tol_constraint, self.tol_optimality = tol_constraint, tol_optimality
         self.max_iter, self.max_time = max_iter, max_time
-        self.rho_ratio, self.max_shift_tries = rho_ratio, max_shift_tries
+        self.max_shift_tries = max_shift_tries
         self.x = np.array(x0, dtype=np.float64)
         self.stats = SolverStats()
         if spd is None:
             spd = SPDSolver(spd_backend)
+        self.rho_ratio = float(rho_ratio) if rho_ratio is not None else float(getattr(spd, "rho_ratio",
+                                                                                      DEFAULT_RHO_RATIO))
         spd.n_factorizations = 0  # this solve's count (a reused solver has counted earlier ones)
         if hasattr(spd, "n_krylov_iterations"):
             spd.n_krylov_iterations = 0  # an iterative KKT solver (nric.time_multigrid): this solve's count
@@ -846,6 +853,18 @@ def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60, anc
         from scipy.sparse.linalg import LinearOperator, minres
 
         m = J.shape[0]
+        # dx is recomputed from lam with the factor, so the linearised stationarity residual is zero for any
+        # lam; the Schur residual is exactly the linearised constraint residual J dx + c. Below
+        # ``residual_floor`` (a tenth of the constraint tolerance) it cannot matter: MINRES stops when
+        # |r| <= rtol |rho S| |lam| (scipy's test), so that level is reached with rtol = floor rho / |lam|.
+        step_tol = getattr(factor, "tol", None)
+        lam_norm = float(np.linalg.norm(lam))
+        if residual_floor > 0 and lam_norm > 0:
+            rtol = min(max(rtol, residual_floor * rho / lam_norm), 1e-3)
+        if step_tol is not None:
+            # The Schur iteration's products and right-hand side need a tenth of its own (floored) tolerance,
+            # not of the step's: finger K = 8, last step, 11 -> 7 PCG iterations a product.
+            factor.tol = max(rtol / 10, step_tol)
         r_target = -c + J @ factor.solve(base)
         counter = [0]
 
@@ -857,14 +876,9 @@ def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60, anc
             r_target = r_target + delta * anchor
         S = LinearOperator((m, m), matvec=lambda v: J @ factor.solve(J.T @ v) + delta * v, dtype=np.float64)
         P = LinearOperator((m, m), matvec=lambda v: rho * v, dtype=np.float64)
-        # dx is recomputed from lam with the factor, so the linearised stationarity residual is zero for any
-        # lam; the Schur residual is exactly the linearised constraint residual J dx + c. Below
-        # ``residual_floor`` (a tenth of the constraint tolerance) it cannot matter: MINRES stops when
-        # |r| <= rtol |rho S| |lam| (scipy's test), so that level is reached with rtol = floor rho / |lam|.
-        lam_norm = float(np.linalg.norm(lam))
-        if residual_floor > 0 and lam_norm > 0:
-            rtol = min(max(rtol, residual_floor * rho / lam_norm), 1e-3)
         lam, _ = minres(S, r_target, x0=lam, rtol=rtol, maxiter=max_iter, M=P, callback=count)
+        if step_tol is not None:
+            factor.tol = step_tol  # the step itself at the step's tolerance
         dx = factor.solve(J.T @ lam - base)
         n_solves += 2 + counter[0]
     if stats is not None:
