@@ -22,6 +22,10 @@ import torch
 from .linalg import PatternAssembler
 from .topology import Topology
 
+# Edges x pairs (or shapes) whose derivatives are evaluated in one batch (NRICPathProblem._chunk): the finger (6132
+# edges) in chunks of 4, a 5k-vertex scan one at a time, the 121-vertex plate all at once.
+_CHUNK_EDGES = 25000
+
 __all__ = ["ShapeProblem", "PathProblem", "NRICShapeProblem", "NRICPathProblem", "ProblemStructure",
            "free_indices", "path_shapes"]
 
@@ -187,7 +191,7 @@ class ShapeProblem:
                 w = self.energy.value(*self._pair_arguments(Y), check=False)
                 f = self._weighted_sum(w)
                 return f if np.isfinite(f) else np.inf
-            d = self.energy.derivatives(*self._pair_arguments(Y), order=order, check=False)
+            d = self._chunked_derivatives(*self._pair_arguments(Y), order)
         f = self._weighted_sum(d.value)
         if not np.isfinite(f):
             f = np.inf
@@ -208,6 +212,27 @@ class ShapeProblem:
         if order == 1:
             return f, g
         return f, g, self._assemble_hessian(d.hessian)
+
+    def _chunk(self) -> int:
+        """Pairs or shapes evaluated together: all on small meshes, fewer on large ones, so that the
+        temporaries of the closed-form derivatives stay bounded (finger K = 32: 0.5 GB for the objective's
+        Hessian, 0.6 GB for the constraint Hessian at once, a fraction of that per chunk of four)."""
+        return max(1, _CHUNK_EDGES // max(self.topo.n_edges, 1))
+
+    def _chunked_derivatives(self, z_ref, z_def, order):
+        """``energy.derivatives`` over the pairs in chunks (:meth:`_chunk`), the results joined."""
+        n, step = z_ref.shape[0], self._chunk()
+        if n <= step:
+            return self.energy.derivatives(z_ref, z_def, order=order, check=False)
+        parts = [self.energy.derivatives(z_ref[a:a + step], z_def[a:a + step], order=order, check=False)
+                 for a in range(0, n, step)]  # loop over chunks of pairs (time), not over mesh elements
+        hessian = None
+        if order == 2:
+            hessian = {key: (*parts[0].hessian[key][:2], torch.cat([q.hessian[key][2] for q in parts]))
+                       for key in parts[0].hessian}
+        return type(parts[0])(value=torch.cat([q.value for q in parts]),
+                              grad_ref=torch.cat([q.grad_ref for q in parts]),
+                              grad_def=torch.cat([q.grad_def for q in parts]), hessian=hessian)
 
     def _assemble_hessian(self, blocks) -> sp.csr_matrix:
         if self.structure.hessian is None:
@@ -407,8 +432,13 @@ class NRICShapeProblem(ShapeProblem):
         op = self.constraints_op
         Zi = self._inner(x)
         lam_t = torch.as_tensor(np.asarray(lam, np.float64)).reshape(len(self.free_shapes), op.n_constraints)
+        step = self._chunk()
         with torch.no_grad():
-            hv = op.hessian_contraction_values(Zi, lam_t)
+            if len(Zi) <= step:
+                hv = op.hessian_contraction_values(Zi, lam_t)
+            else:  # in chunks of shapes: see _chunk
+                hv = torch.cat([op.hessian_contraction_values(Zi[a:a + step], lam_t[a:a + step])
+                                for a in range(0, len(Zi), step)])
         hv = hv.numpy() if isinstance(hv, torch.Tensor) else np.asarray(hv)
         indptr, indices, shape, keep = self.constraint_hessian_structure()
         values = hv[:, keep] if keep is not None else hv

@@ -97,6 +97,14 @@ class _Pattern:
         if not np.array_equal(keys[np.minimum(slot, self.nnz - 1)], cols * n + rows):
             raise ValueError("_Pattern: the block pattern must be symmetric")
         self.transpose = slot  # data[transpose] holds the transposed block
+        self._diagonal_slots = None
+
+    @property
+    def diagonal_slots(self) -> np.ndarray:
+        """Positions of the diagonal entries (every block pattern holds the identity)."""
+        if self._diagonal_slots is None:
+            self._diagonal_slots = self.slots(np.arange(self.n, dtype=np.int64) * (self.n + 1))
+        return self._diagonal_slots
 
     def slots(self, keys: np.ndarray):
         """Positions of ``keys`` in the pattern, or None if one lies outside it."""
@@ -302,7 +310,7 @@ class TimeMultigridSolver:
         self.levels_used = None  # time grids (segments) of the last factor's hierarchy
         self._pattern = None
         self._factors = None  # PatternFactors: (level, block) -> factor, one structure and ordering for all
-        self._block_map = None  # where the entries of the last M's structure go (see _blocks)
+        self._block_maps = {}  # per matrix name: where the entries of its last structure go (see _blocks)
         self.keep_blocks = False  # keep the coarse levels' diagonal blocks as matrices too (tests; more memory)
         self._jacobian_map = None  # the same for J (see _jacobian_blocks)
 
@@ -367,12 +375,13 @@ class TimeMultigridSolver:
         self.ordering = nested_dissection_order(ones_pattern, self.groups)
         self._factors = PatternFactors(self._pattern.indptr, self._pattern.indices, self.backend, self.ordering)
 
-    def _blocks(self, M):
+    def _blocks(self, M, name="M", subtract_from=None):
         """``(Ad, Ao)``: the diagonal and upper off-diagonal blocks of ``M`` (csr) as data on the block pattern,
-        or None if ``M`` has entries outside it."""
+        or None if ``M`` has entries outside it. ``name``: which matrix it is (its map is cached under it);
+        ``subtract_from``: ``(Ad, Ao)`` of another matrix to subtract ``M``'s blocks from, in place (returned)."""
         nb, nf, _ = self.layout
         nnz = self._pattern.nnz
-        cache = self._block_map
+        cache = self._block_maps.get(name)
         if cache is not None and cache[0] is self._pattern and np.array_equal(cache[1], M.indptr) and \
                 np.array_equal(cache[2], M.indices):
             near, keep, target = cache[3:]  # the same structure as the last M (every Newton step, in practice)
@@ -389,13 +398,18 @@ class TimeMultigridSolver:
             flat = (br[keep] + nb * d[keep]) * nnz + slot
             target = flat.astype(np.int32) if (2 * nb - 1) * nnz < 2**31 else flat
             near = None if near.all() else near
-            self._block_map = (self._pattern, M.indptr.copy(), M.indices.copy(), near, keep, target)
+            self._block_maps[name] = (self._pattern, M.indptr.copy(), M.indices.copy(), near, keep, target)
         if near is not None and np.any(M.data[~near] != 0):
             raise NRICError("TimeMultigridSolver: the matrix is not block tridiagonal in time")
         kept = M.data[keep]
         # The diagonal and upper blocks in arrays of their own, so that the upper ones can be freed without the
         # diagonal ones (see _Level).
         upper = target >= nb * nnz
+        if subtract_from is not None:
+            Ad, Ao = subtract_from
+            Ad.reshape(-1)[target[~upper]] -= kept[~upper]  # the positions of one matrix are distinct
+            Ao.reshape(-1)[target[upper] - nb * nnz] -= kept[upper]
+            return Ad, Ao
         Ad, Ao = np.zeros((nb, nnz)), np.zeros((max(nb - 1, 0), nnz))
         Ad.reshape(-1)[target[~upper]] = kept[~upper]
         Ao.reshape(-1)[target[upper] - nb * nnz] = kept[upper]
@@ -458,18 +472,74 @@ class TimeMultigridSolver:
             self._set_pattern(M, J if has_J else None, old=self._pattern)
             blocks = self._blocks(M)
         Ad, Ao = blocks
+        Jd, jpattern, Hd = None, None, Ad
+        if nb > 1 and has_J:
+            Jd, jpattern = self._jacobian_blocks(J)
+            Hd = Ad.copy()  # H_L's blocks (with the shift); the penalty is rebuilt per level
+            for k in range(nb):  # loop over shapes (time), one block-sized penalty at a time
+                Hd[k] -= rho * self._gram(Jd[k], jpattern)
+        return self._hierarchy(Ad, Ao, Hd, Jd, jpattern, rho)
+
+    def factorize_parts(self, H, HC, J, rho: float, shift: float = 0.0) -> TimeMultigridFactor:
+        """:meth:`factorize` of ``M = H - HC + rho J^T J + shift I`` from its parts (``HC``, ``J`` may be None):
+        the blocks of ``H`` and ``HC`` are read into the block data directly and each shape's penalty
+        ``J_k^T J_k`` is formed alone, so neither ``M`` nor ``J^T J`` of the whole path exists (nor the
+        temporaries of their sums: about a quarter of the finger's peak at K = 32). What
+        :func:`nric.optim.kkt_newton` calls."""
+        if self.layout is None:
+            raise NRICError("TimeMultigridSolver: no block layout (use for_problem or analyse_problem)")
+        self.n_factorizations += 1
+        nb, nf, mb = self.layout
+        H = _canonical(H)
+        HC = _canonical(HC) if HC is not None and HC.nnz else None
+        for name, A in (("H", H), ("HC", HC)):
+            if A is None:
+                continue
+            if A.shape != (nb * nf, nb * nf):
+                raise NRICError(f"TimeMultigridSolver: {name} of shape {A.shape}, expected {(nb * nf, nb * nf)}")
+            if not np.all(np.isfinite(A.data)):
+                raise NotPositiveDefiniteError("matrix has non-finite entries")
+        has_J = J is not None and J.shape[0] > 0 and rho > 0
+        if has_J and not np.all(np.isfinite(sp.csr_matrix(J).data)):
+            raise NotPositiveDefiniteError("matrix has non-finite entries")
+
+        def union():
+            P = _ones(H) + sp.identity(nb * nf, format="csr")
+            return P + _ones(HC) if HC is not None else P
+
+        if self._pattern is None:
+            self._set_pattern(union(), J if has_J else None)
+        parts = self._part_blocks(H, HC)
+        if parts is None:  # a pattern wider than the analysed one: analyse again (not seen on path problems)
+            self._set_pattern(union(), J if has_J else None, old=self._pattern)
+            parts = self._part_blocks(H, HC)
+        Hd, Ao = parts
+        if shift:
+            Hd[:, self._pattern.diagonal_slots] += shift
+        Jd, jpattern, Ad = None, None, Hd
+        if has_J:
+            Jd, jpattern = self._jacobian_blocks(J)
+            Ad = Hd.copy()
+            for k in range(nb):  # loop over shapes (time), one block-sized penalty at a time
+                Ad[k] += rho * self._gram(Jd[k], jpattern)
+        return self._hierarchy(Ad, Ao, Hd, Jd if nb > 1 else None, jpattern, rho)
+
+    def _part_blocks(self, H, HC):
+        """``(Hd, Ho)`` of ``H - HC`` on the block pattern, or None if an entry lies outside it."""
+        blocks = self._blocks(H, "H")
+        if blocks is None or HC is None:
+            return blocks
+        return self._blocks(HC, "HC", subtract_from=blocks)
+
+    def _hierarchy(self, Ad, Ao, Hd, Jd, jpattern, rho) -> TimeMultigridFactor:
+        """The V-cycle's levels from the fine blocks ``Ad`` (of M), ``Ao`` (upper), ``Hd`` (``Ad`` without the
+        penalty) and the Jacobian blocks ``Jd`` (None: no penalty on the coarse levels)."""
+        nb, nf, _ = self.layout
         factors = [self._factor(0, k, Ad[k]) for k in range(nb)]  # raises: a principal submatrix of M
         # The fine level keeps its diagonal blocks (views of the block data the level holds anyway): CG multiplies
         # by M through them, so M itself is not kept (finger K = 32: 19M entries, 0.23 GB).
         levels, Ws, Ks = [_Level(self._pattern, Ad, Ao, factors, keep_diagonal=True)], [], [nb + 1]
         if nb > 1:
-            if has_J:
-                Jd, jpattern = self._jacobian_blocks(J)
-                Hd = Ad.copy()  # H_L's blocks (with the shift); the penalty is rebuilt per level
-                for k in range(nb):  # loop over shapes (time), one block-sized penalty at a time
-                    Hd[k] -= rho * self._gram(Jd[k], jpattern)
-            else:
-                Jd, jpattern, Hd = None, None, Ad
             Ho, N = Ao, np.ones(nb)
             for level, (Kl, Kc) in enumerate(zip(time_grids(nb + 1), time_grids(nb + 1)[1:])):
                 W = time_interpolation(Kl, Kc)

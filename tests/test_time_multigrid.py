@@ -170,8 +170,8 @@ def test_negative_curvature_in_a_solve_runs_the_inertia_correction(first_step):
     class Flaky(TimeMultigridSolver):
         raised = 0
 
-        def factorize(self, M, J=None, rho=0.0):
-            factor = super().factorize(M, J, rho)
+        def factorize_parts(self, H, HC, J, rho, shift=0.0):  # what kkt_newton calls
+            factor = super().factorize_parts(H, HC, J, rho, shift)
             if not Flaky.raised:
                 Flaky.raised = 1
 
@@ -183,6 +183,30 @@ def test_negative_curvature_in_a_solve_runs_the_inertia_correction(first_step):
 
     res = kkt_newton(problem, problem.x_start, spd=Flaky.for_problem(problem), warn=False)
     assert Flaky.raised and res.success and res.stats.max_shift > 0
+
+
+def test_factorize_parts_is_factorize_of_the_assembled_matrix(first_step):
+    """The blocks read from H, HC and each shape's J_k^T J_k are those of the assembled M = H - HC + rho J^T J +
+    shift I: the two factors give the same preconditioner and the same M products."""
+    problem, _, J, rho = first_step
+    x0 = problem.x_start
+    _, _, H = problem.objective(x0, 2)
+    lam = np.random.default_rng(3).standard_normal(problem.m) * 1e-2
+    HC = problem.constraint_hessian(x0, lam)
+    system = _AugmentedSystem(H, HC, J)
+    system.new_iterate(J)
+    shift = 1e-3 * system.mean_abs_diagonal(H, HC)
+    M = system.assemble(H, HC, rho, shift)
+    whole = TimeMultigridSolver.for_problem(problem).factorize(M, J, rho)
+    parts = TimeMultigridSolver.for_problem(problem).factorize_parts(H, HC, J, rho, shift)
+    r = np.random.default_rng(4).standard_normal(M.shape[0])
+    assert np.allclose(parts.matvec(r), M @ r, rtol=1e-13, atol=1e-13 * float(np.abs(M @ r).max()))
+    a, b = whole.precondition(r), parts.precondition(r)
+    assert np.linalg.norm(a - b) <= 1e-10 * np.linalg.norm(a)
+    lean = _AugmentedSystem(H, HC, J, form_gram=False)
+    lean.new_iterate(J)
+    assert lean.JtJ is None
+    assert lean.mean_gram_diagonal == pytest.approx(system.mean_gram_diagonal, rel=1e-13)
 
 
 @pytest.mark.parametrize("name", ["plate", "bar"])
@@ -245,3 +269,23 @@ def test_space_solve_takes_the_linear_solver(first_step):
     assert abs(mg.fun - direct.fun) <= 1e-10 * direct.fun
     with pytest.raises(NRICError, match="linear_solver"):
         space.solve(problem, problem.x_start, linear_solver="auto")
+
+
+def test_chunked_derivatives_equal_the_batched_ones(first_step, monkeypatch):
+    """The path problem evaluates its Hessians in chunks of pairs and shapes on large meshes (nric.path._chunk):
+    the same values as in one batch, to rounding (the plate K = 8 in chunks of 3)."""
+    import nric.path
+
+    problem = first_step[0]
+    x = problem.x_start + 1e-3 * np.random.default_rng(5).standard_normal(problem.n)
+    lam = np.random.default_rng(6).standard_normal(problem.m) * 1e-2
+    f1, g1, H1 = problem.objective(x, 2)
+    HC1 = problem.constraint_hessian(x, lam)
+    monkeypatch.setattr(nric.path, "_CHUNK_EDGES", 3 * problem.topo.n_edges)
+    assert problem._chunk() == 3 < len(problem.pairs)
+    f2, g2, H2 = problem.objective(x, 2)
+    HC2 = problem.constraint_hessian(x, lam)
+    assert f2 == pytest.approx(f1, rel=1e-14) and np.allclose(g2, g1, rtol=1e-14, atol=1e-15 * np.abs(g1).max())
+    for A, B in ((H1, H2), (HC1, HC2)):
+        assert np.array_equal(A.indptr, B.indptr) and np.array_equal(A.indices, B.indices)
+        assert np.allclose(B.data, A.data, rtol=1e-14, atol=1e-14 * np.abs(A.data).max())

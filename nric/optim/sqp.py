@@ -347,7 +347,7 @@ class _KKTNewton:
         HC = self.problem.constraint_hessian(self.x, self.lam) if m else None
         Jm = self.J if m else None
         if self.system is None or not self.system.matches(H, HC, Jm):
-            self.system = _AugmentedSystem(H, HC, Jm)
+            self.system = _AugmentedSystem(H, HC, Jm, form_gram=not hasattr(self.spd, "factorize_parts"))
             if self.spd.ordering is None:
                 analyse_kkt(self.problem, H, HC, Jm, self.spd, analyse=False)
         self.system.new_iterate(Jm)
@@ -697,16 +697,30 @@ class _AugmentedSystem:
     scipy's compiled kernels make one assembly a few milliseconds.
     """
 
-    def __init__(self, H, HC, J):
+    def __init__(self, H, HC, J, form_gram: bool = True):
         self.n = H.shape[0]
         self._eye = sp.identity(self.n, format="csr")
         self.JtJ = None
+        self.mean_gram_diagonal = 0.0
+        # Without ``form_gram`` (a solver that forms its penalty per shape, TimeMultigridSolver.factorize_parts)
+        # only the mean diagonal of J^T J is kept: the column sums of squares of J.
+        self.form_gram = form_gram
 
     def matches(self, H, HC, J) -> bool:
         return H.shape[0] == self.n
 
     def new_iterate(self, J) -> None:
-        self.JtJ = (J.T @ J).tocsr() if J is not None else None
+        if J is None:
+            self.JtJ, self.mean_gram_diagonal = None, 0.0
+        elif self.form_gram:
+            self.JtJ = (J.T @ J).tocsr()
+            self.mean_gram_diagonal = float(self.JtJ.diagonal().mean())
+        else:
+            J = sp.csr_matrix(J)
+            if not J.has_canonical_format:
+                J = J.copy()
+                J.sum_duplicates()
+            self.mean_gram_diagonal = float(np.square(J.data).sum() / max(J.shape[1], 1))
 
     def pattern(self, H, HC, J) -> sp.csr_matrix:
         """Structure of ``M`` (for the fill-reducing ordering)."""
@@ -722,7 +736,7 @@ class _AugmentedSystem:
 
     def choose_rho(self, H, HC, ratio) -> float:
         """``rho`` balancing the mean diagonals of ``H_L`` and ``J^T J``, times ``ratio``."""
-        mean_j = float(self.JtJ.diagonal().mean()) if self.JtJ is not None else 0.0
+        mean_j = self.mean_gram_diagonal
         if mean_j <= 0:
             return 0.0
         return ratio * self.mean_abs_diagonal(H, HC) / mean_j
@@ -776,10 +790,14 @@ def _factorize_with_shift(system, H, HC, J, rho_ratio, memory, spd, stats, max_t
         if max_factorizations is not None and spd.n_factorizations >= max_factorizations:
             return None  # the solve's cap: no more attempts
         try:
-            M = system.assemble(H, HC, base * rho_factor, shift)
-            # An iterative solver in time (nric.time_multigrid) builds its coarse operators from J and rho.
-            factor = spd.factorize(M, J, base * rho_factor) if getattr(spd, "wants_constraints", False) \
-                else spd.factorize(M)
+            if hasattr(spd, "factorize_parts"):
+                # An iterative solver in time (nric.time_multigrid) reads the parts into its per-shape blocks (the
+                # whole-path M is never formed) and builds its coarse operators from J and rho.
+                factor = spd.factorize_parts(H, HC, J, base * rho_factor, shift)
+            else:
+                M = system.assemble(H, HC, base * rho_factor, shift)
+                factor = spd.factorize(M, J, base * rho_factor) if getattr(spd, "wants_constraints", False) \
+                    else spd.factorize(M)
         except NotPositiveDefiniteError:
             return None
         stats.max_shift = max(stats.max_shift, shift)
