@@ -304,10 +304,10 @@ def interpolate(
     linear_solver : {"auto", "direct", "multigrid"}
         How ``solver="kkt"`` solves its KKT systems: ``"direct"``, one Cholesky factor of the whole path's
         matrix (memory about ``(K - 1)^1.8``); ``"multigrid"``, PCG with a V-cycle in time over per-shape
-        factors (:mod:`nric.time_multigrid`: memory linear in K, 8-11 iterations per solve for K = 4..64).
+        factors (:mod:`nric.time_multigrid`: memory linear in K, 5-8 iterations per solve for K = 4..32).
         ``"auto"`` (default) sizes both before factorising (:mod:`nric.linear_plan`): direct while its factor
-        is small or less than 6 times the per-shape factors together, multigrid beyond (finger: from about
-        K = 16) or where the direct factor does not fit ``max_memory``. The report's ``settings`` say which
+        is small (under 0.25 GB) or less than 3 times the per-shape factors together, multigrid beyond (from
+        K = 7) or where the direct factor does not fit ``max_memory``. The report's ``settings`` say which
         ran, why, and the predicted peaks (``linear_solver``, ``linear_solver_reason``, ``memory``).
     max_memory : float, optional
         GB this process may reach at its peak (default: what it holds now plus 80 % of the memory available).
