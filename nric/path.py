@@ -22,9 +22,9 @@ import torch
 from .linalg import PatternAssembler
 from .topology import Topology
 
-# Edges x pairs (or shapes) whose derivatives are evaluated in one batch (NRICPathProblem._chunk): the finger (6132
-# edges) in chunks of 4, a 5k-vertex scan one at a time, the 121-vertex plate all at once.
-_CHUNK_EDGES = 25000
+# Shape entries x pairs (or shapes) whose derivatives are evaluated in one batch (ShapeProblem._chunk): NRIC of the
+# finger (2 x 6132 edges) in chunks of 4, of a 5k-vertex scan one at a time, of the 121-vertex plate all at once.
+_CHUNK_ENTRIES = 50000
 
 __all__ = ["ShapeProblem", "PathProblem", "NRICShapeProblem", "NRICPathProblem", "ProblemStructure",
            "free_indices", "path_shapes"]
@@ -215,9 +215,9 @@ class ShapeProblem:
 
     def _chunk(self) -> int:
         """Pairs or shapes evaluated together: all on small meshes, fewer on large ones, so that the
-        temporaries of the closed-form derivatives stay bounded (finger K = 32: 0.5 GB for the objective's
-        Hessian, 0.6 GB for the constraint Hessian at once, a fraction of that per chunk of four)."""
-        return max(1, _CHUNK_EDGES // max(self.topo.n_edges, 1))
+        temporaries of the closed-form derivatives stay bounded (finger K = 32: the constraint Hessian's 0.6 GB
+        at once, 0.1 GB in chunks of four)."""
+        return max(1, _CHUNK_ENTRIES // max(self.shape_size, 1))
 
     def _chunked_derivatives(self, z_ref, z_def, order):
         """``energy.derivatives`` over the pairs in chunks (:meth:`_chunk`), the results joined."""

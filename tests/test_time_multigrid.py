@@ -281,7 +281,7 @@ def test_chunked_derivatives_equal_the_batched_ones(first_step, monkeypatch):
     lam = np.random.default_rng(6).standard_normal(problem.m) * 1e-2
     f1, g1, H1 = problem.objective(x, 2)
     HC1 = problem.constraint_hessian(x, lam)
-    monkeypatch.setattr(nric.path, "_CHUNK_EDGES", 3 * problem.topo.n_edges)
+    monkeypatch.setattr(nric.path, "_CHUNK_ENTRIES", 3 * problem.shape_size)
     assert problem._chunk() == 3 < len(problem.pairs)
     f2, g2, H2 = problem.objective(x, 2)
     HC2 = problem.constraint_hessian(x, lam)
