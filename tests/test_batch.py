@@ -224,14 +224,16 @@ def test_rerun_skips_finished_jobs_and_reruns_changed_ones(tmp_path, capsys):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["SIGINT", "SIGKILL"])
 def test_killed_batch_reruns_the_rest_and_keeps_what_was_written(tmp_path, sig, capsys):
-    # Jobs of about a second each: the signal, sent once the first job is written, must come while the others
-    # still run, also on a loaded machine (with 0.6 s jobs a CI run once saw the batch finish first).
-    paths = make_meshes(tmp_path / "m", [0.1, 0.2, 0.3, 0.35, 0.4, 0.45, 0.5], n=20, twist=0.5)
+    paths = make_meshes(tmp_path / "m", [0.1, 0.2, 0.3, 0.35, 0.4, 0.45, 0.5], n=14, twist=0.5)
     rows = [{"a": paths[0], "b": p, "K": 5, "out": f"job{k}"} for k, p in enumerate(paths[1:])]
     table = write_table(tmp_path / "jobs.csv", rows)
     out = tmp_path / "out"
+    # SIGINT at its default in the batch process: a test run started in the background by a shell without job
+    # control ignores SIGINT, children inherit that, and Python then installs no KeyboardInterrupt handler (the
+    # batch would run to its end).
     proc = subprocess.Popen([sys.executable, "-m", "nric_cli", "batch", str(table), "--out", str(out), "--serial",
-                             "--no-progress"], env=cli_env(tmp_path), stderr=subprocess.PIPE, text=True)
+                             "--no-progress"], env=cli_env(tmp_path), stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 60
         while not any((out / r["out"] / "report.json").exists() for r in rows):
