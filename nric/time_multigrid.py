@@ -271,9 +271,11 @@ class TimeMultigridSolver:
     """Factorisations of path KKT matrices by per-shape blocks and a V-cycle in time (see the module docstring).
 
     Used in place of an :class:`nric.linalg.SPDSolver` by :func:`nric.optim.kkt_newton` (``spd=...``): it
-    has ``backend``, ``n_factorizations``, ``factorize(M, J, rho)`` (the constraint Jacobian and penalty build
-    the coarse operators) and :meth:`analyse_problem` (what :func:`nric.optim.sqp.analyse_kkt` calls: the block
-    layout and the per-shape ordering, instead of the whole path's).
+    has ``backend``, ``n_factorizations``, ``rho_ratio`` (the penalty kkt_newton uses with it),
+    :meth:`factorize_parts` (what kkt_newton calls: ``M`` from ``H``, ``HC``, ``J``, ``rho``, ``shift`` without
+    forming it), ``factorize(M, J, rho)`` (an assembled ``M``; the constraint Jacobian and penalty build the coarse
+    operators) and :meth:`analyse_problem` (what :func:`nric.optim.sqp.analyse_kkt` calls: the block layout and
+    the per-shape ordering, instead of the whole path's).
 
     Parameters
     ----------

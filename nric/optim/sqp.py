@@ -881,7 +881,7 @@ def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60, anc
             rtol = min(max(rtol, residual_floor * rho / lam_norm), 1e-3)
         if step_tol is not None:
             # The Schur iteration's products and right-hand side need a tenth of its own (floored) tolerance,
-            # not of the step's: finger K = 8, last step, 11 -> 7 PCG iterations a product.
+            # not of the step's: finger K = 8, last step, 11 -> 9 PCG iterations a product.
             factor.tol = max(rtol / 10, step_tol)
         r_target = -c + J @ factor.solve(base)
         counter = [0]
