@@ -313,6 +313,7 @@ class TimeMultigridSolver:
         self._pattern = None
         self._factors = None  # PatternFactors: (level, block) -> factor, one structure and ordering for all
         self._block_maps = {}  # per matrix name: where the entries of its last structure go (see _blocks)
+        self._gram_slots = None  # where the entries of a block's J_k^T J_k go (see _gram)
         self.keep_blocks = False  # keep the coarse levels' diagonal blocks as matrices too (tests; more memory)
         self._jacobian_map = None  # the same for J (see _jacobian_blocks)
 
@@ -386,7 +387,7 @@ class TimeMultigridSolver:
         cache = self._block_maps.get(name)
         if cache is not None and cache[0] is self._pattern and np.array_equal(cache[1], M.indptr) and \
                 np.array_equal(cache[2], M.indices):
-            near, keep, target = cache[3:]  # the same structure as the last M (every Newton step, in practice)
+            near, target = cache[3:]  # the same structure as the last M (every Newton step, in practice)
         else:
             br, bc, key, _ = _local_keys(M, nf)  # coo of a csr matrix keeps the order of M.data
             d = bc - br
@@ -395,26 +396,27 @@ class TimeMultigridSolver:
             slot = self._pattern.slots(key[keep])
             if slot is None:
                 return None
-            # One flat position per kept entry, diagonal block k at k * nnz, upper block k at (nb + k) * nnz (4
-            # bytes an entry where that fits int32): it is kept for every later Newton step.
-            flat = (br[keep] + nb * d[keep]) * nnz + slot
-            target = flat.astype(np.int32) if (2 * nb - 1) * nnz < 2**31 else flat
+            # Per kept entry of M.data its flat position in the diagonal blocks (block k at k * nnz) or in the
+            # upper ones, the two apart so that the upper blocks can be freed without the diagonal ones (see
+            # _Level); int32 where that fits (8 bytes an entry with the entry numbers): kept for every later step.
+            index = np.int32 if max(len(M.data), nb * nnz) < 2**31 else np.int64
+            entry, upper = np.flatnonzero(keep), d[keep] == 1
+            flat = br[keep] * nnz + slot
+            target = (entry[~upper].astype(index), flat[~upper].astype(index), entry[upper].astype(index),
+                      flat[upper].astype(index))
             near = None if near.all() else near
-            self._block_maps[name] = (self._pattern, M.indptr.copy(), M.indices.copy(), near, keep, target)
+            self._block_maps[name] = (self._pattern, M.indptr.copy(), M.indices.copy(), near, target)
         if near is not None and np.any(M.data[~near] != 0):
             raise NRICError("TimeMultigridSolver: the matrix is not block tridiagonal in time")
-        kept = M.data[keep]
-        # The diagonal and upper blocks in arrays of their own, so that the upper ones can be freed without the
-        # diagonal ones (see _Level).
-        upper = target >= nb * nnz
+        diagonal_entry, diagonal_slot, upper_entry, upper_slot = target
         if subtract_from is not None:
             Ad, Ao = subtract_from
-            Ad.reshape(-1)[target[~upper]] -= kept[~upper]  # the positions of one matrix are distinct
-            Ao.reshape(-1)[target[upper] - nb * nnz] -= kept[upper]
+            Ad.reshape(-1)[diagonal_slot] -= M.data[diagonal_entry]  # the positions of one matrix are distinct
+            Ao.reshape(-1)[upper_slot] -= M.data[upper_entry]
             return Ad, Ao
         Ad, Ao = np.zeros((nb, nnz)), np.zeros((max(nb - 1, 0), nnz))
-        Ad.reshape(-1)[target[~upper]] = kept[~upper]
-        Ao.reshape(-1)[target[upper] - nb * nnz] = kept[upper]
+        Ad.reshape(-1)[diagonal_slot] = M.data[diagonal_entry]
+        Ao.reshape(-1)[upper_slot] = M.data[upper_entry]
         return Ad, Ao
 
     def _jacobian_blocks(self, J):
@@ -445,9 +447,17 @@ class TimeMultigridSolver:
         Jc = sp.csr_matrix((jdata, (rows, cols)), shape=(mb, nf))
         G = (Jc.T @ Jc).tocsr()
         G.sort_indices()
-        slot = self._pattern.slots(_csr_keys(G))
-        if slot is None:
-            raise NRICError("TimeMultigridSolver: a coarse penalty falls outside the block pattern")
+        # Every block's product has the same structure but where a value cancels exactly (scipy drops those):
+        # the positions are looked up once per structure (plate4SD K = 14: 0.8 s of searches in 16 s otherwise).
+        cached = self._gram_slots
+        if cached is not None and cached[0] is self._pattern and np.array_equal(cached[1], G.indptr) \
+                and np.array_equal(cached[2], G.indices):
+            slot = cached[3]
+        else:
+            slot = self._pattern.slots(_csr_keys(G))
+            if slot is None:
+                raise NRICError("TimeMultigridSolver: a coarse penalty falls outside the block pattern")
+            self._gram_slots = (self._pattern, G.indptr.copy(), G.indices.copy(), slot)
         out = np.zeros(self._pattern.nnz)
         out[slot] = G.data
         return out
