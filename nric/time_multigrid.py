@@ -294,8 +294,9 @@ class TimeMultigridSolver:
     # The penalty kkt_newton puts on J^T J (relative, see nric.optim.sqp.DEFAULT_RHO_RATIO), 100 times the direct
     # factor's: the Schur iteration's preconditioner ``rho I`` then leaves few slow multiplier directions (finger
     # K = 8: 2 instead of up to 17 MINRES iterations a step, each a PCG solve), while the blocks carry
-    # ``rho J_k^T J_k`` exactly, so PCG does not slow down. Finger K = 8 / 16: 46.3 / ~140 s -> 24.9 / 76.8 s
-    # (one Newton step more, 370 -> 136 V-cycles at K = 8); 10x: 29.1 s, 1000x: 33.1 s (10 Newton steps).
+    # ``rho J_k^T J_k`` exactly, so PCG does not slow down. Finger K = 8: 46.3 -> 24.9 s (one Newton step more,
+    # 370 -> 136 V-cycles); 10x: 29.1 s, 1000x: 33.1 s (10 Newton steps). K = 16: 166 s before (and before the
+    # compact coupling blocks), 68.4 s with both.
     rho_ratio = 1e6
 
     def __init__(self, backend: str = "auto", n_blocks=None, block_size=None, constraint_block=None,
@@ -487,16 +488,14 @@ class TimeMultigridSolver:
         Jd, jpattern, Hd = None, None, Ad
         if nb > 1 and has_J:
             Jd, jpattern = self._jacobian_blocks(J)
-            Hd = Ad.copy()  # H_L's blocks (with the shift); the penalty is rebuilt per level
-            for k in range(nb):  # loop over shapes (time), one block-sized penalty at a time
-                Hd[k] -= rho * self._gram(Jd[k], jpattern)
+            Hd = self._plus_penalty(Ad, Jd, jpattern, -rho)  # H_L's blocks (with the shift): rebuilt per level
         return self._hierarchy(Ad, Ao, Hd, Jd, jpattern, rho)
 
     def factorize_parts(self, H, HC, J, rho: float, shift: float = 0.0) -> TimeMultigridFactor:
         """:meth:`factorize` of ``M = H - HC + rho J^T J + shift I`` from its parts (``HC``, ``J`` may be None):
         the blocks of ``H`` and ``HC`` are read into the block data directly and each shape's penalty
         ``J_k^T J_k`` is formed alone, so neither ``M`` nor ``J^T J`` of the whole path exists (nor the
-        temporaries of their sums: about a quarter of the finger's peak at K = 32). What
+        temporaries of their sums: finger K = 16 peak 2.20 -> 2.02 GB). What
         :func:`nric.optim.kkt_newton` calls."""
         if self.layout is None:
             raise NRICError("TimeMultigridSolver: no block layout (use for_problem or analyse_problem)")
@@ -531,10 +530,15 @@ class TimeMultigridSolver:
         Jd, jpattern, Ad = None, None, Hd
         if has_J:
             Jd, jpattern = self._jacobian_blocks(J)
-            Ad = Hd.copy()
-            for k in range(nb):  # loop over shapes (time), one block-sized penalty at a time
-                Ad[k] += rho * self._gram(Jd[k], jpattern)
+            Ad = self._plus_penalty(Hd, Jd, jpattern, rho)
         return self._hierarchy(Ad, Ao, Hd, Jd if nb > 1 else None, jpattern, rho)
+
+    def _plus_penalty(self, blocks, Jd, jpattern, rho):
+        """A copy of the diagonal ``blocks`` plus ``rho J_k^T J_k`` on each (``rho < 0`` takes it off)."""
+        out = blocks.copy()
+        for k in range(len(out)):  # loop over shapes (time), one block-sized penalty at a time
+            out[k] += rho * self._gram(Jd[k], jpattern)
+        return out
 
     def _part_blocks(self, H, HC):
         """``(Hd, Ho)`` of ``H - HC`` on the block pattern, or None if an entry lies outside it."""
