@@ -20,7 +20,7 @@ from conftest import REPO, SHARED_DATA, import_cli
 
 from nric import batch, shapes
 from nric.errors import NRICError
-from nric.io import save_mesh
+from nric.io import load_mesh, save_mesh
 
 import_cli()
 from nric_cli import main as cli
@@ -191,9 +191,28 @@ def test_batch_writes_what_interpolate_writes_and_bad_rows_fail_alone(tmp_path, 
         assert got["batch"]["job_hash"] == summary[name]["job_hash"]
         for key in ("wall_time_s", "batch", "history"):
             got.pop(key, None), want.pop(key, None)
-        assert got == want
+        # The same report and frames, to rounding: a full CI run once saw the batch's K = 3 solve end 7e-16 apart
+        # from the separate one (no test may hinge on the last bits).
+        assert_same_numbers(got, want)
         for frame in want["frames"]:
-            assert (out / name / frame).read_bytes() == (ref / frame).read_bytes()
+            (V1, F1), (V2, F2) = load_mesh(out / name / frame), load_mesh(ref / frame)
+            assert np.array_equal(F1, F2) and np.allclose(V1, V2, rtol=0, atol=1e-12 * max(1.0, np.abs(V2).max()))
+
+
+def assert_same_numbers(got, want, path="report"):
+    """``got == want`` for JSON values, floats to 1e-12 relative."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), path
+        for key in want:
+            assert_same_numbers(got[key], want[key], f"{path}.{key}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), path
+        for k, (a, b) in enumerate(zip(got, want)):
+            assert_same_numbers(a, b, f"{path}[{k}]")
+    elif isinstance(want, float) and not isinstance(want, bool):
+        assert got == pytest.approx(want, rel=1e-12, abs=1e-300), path
+    else:
+        assert got == want, path
 
 
 def test_rerun_skips_finished_jobs_and_reruns_changed_ones(tmp_path, capsys):
