@@ -524,19 +524,20 @@ class _Job:
                                           constraint_vertices=vertices, z_held=zA)
         if self.start == "auto":
             self.start = self.settings["start"] = _auto_start(self.solver, K, problem)
-        if self.start_frames is not None:
-            Z0 = to_nric(self.start_frames, topo)
-        elif self.start == "multilevel" and problem.n > 0 and not skip_note:
-            Z0 = self._multilevel_start(free, vertices)
-        else:
-            Z0 = start_path(zA, zB, K, "linear" if self.start == "multilevel" else self.start, topo=topo,
-                            V_start=self.A)
-        x0 = problem.x_from_path(Z0)
         with contextlib.ExitStack() as lent:
             solve_needed = problem.n > 0 and not skip_note
             spd = None
             if solve_needed and self.solver == "kkt":
+                # Sized before the start's own solves: a run that does not fit the budget ends within seconds.
                 spd = self._linear_solver(problem, lent)
+            if self.start_frames is not None:
+                Z0 = to_nric(self.start_frames, topo)
+            elif self.start == "multilevel" and solve_needed:
+                Z0 = self._multilevel_start(free, vertices)
+            else:
+                Z0 = start_path(zA, zB, K, "linear" if self.start == "multilevel" else self.start, topo=topo,
+                                V_start=self.A)
+            x0 = problem.x_from_path(Z0)
             self.t_setup = time.perf_counter()
             if not solve_needed:
                 # Nothing to solve: every inner shape is the common NRIC (a given start path is not the answer).

@@ -163,6 +163,22 @@ def test_a_sized_run_reports_its_plan_and_a_budget_too_small_is_refused_before_a
     assert time.perf_counter() - t < 10
 
 
+def test_a_budget_too_small_is_refused_before_the_multilevel_start_solves_anything(monkeypatch):
+    """The plan is made for the full path before the start's coarse and midpoint solves (they took most of the
+    18 s a refused finger K = 16 run spent before the plan moved ahead of them)."""
+    import nric.multilevel
+
+    _, (A, B, F), _ = _plate_problem(8)
+    space = ShapeSpace(F, n_vertices=len(A))
+
+    def no_start(*args, **kwargs):
+        raise AssertionError("the multilevel start ran before the memory plan")
+
+    monkeypatch.setattr(nric.multilevel, "multilevel_start", no_start)
+    with pytest.raises(MemoryBudgetError, match="no linear solver fits"):
+        space.interpolate(A, B, 8, start="multilevel", max_memory=0.01)
+
+
 def test_cli_max_memory_too_small_ends_at_once_with_one_line(tmp_path):
     """The acceptance case: a budget nothing fits gives exit code 2, one line on stderr, no output folder."""
     a, b = REPO / "data" / "plate" / "plate_rolledA.ply", REPO / "data" / "plate" / "plate_rolledB.ply"
