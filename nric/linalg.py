@@ -280,6 +280,19 @@ class SPDSolver:
             keys = _csc_keys(self._expected)
             self._analyse_keys(keys, n, np.zeros(len(keys)))
 
+    def factor_bytes(self) -> int:
+        """Bytes of the factor values CHOLMOD holds (or will hold) for the current analysis (0 without one, or
+        where the size cannot be read)."""
+        if self._symbolic is None:
+            return 0
+        entries = cholmod_factor_entries(self._symbolic[4], self._symbolic[0])
+        return 0 if entries is None else 8 * int(entries)
+
+    def release(self) -> None:
+        """Let go of the symbolic analysis and the numeric factor in it; the ordering and the expected pattern
+        stay, so the next :meth:`analyse` or factorisation makes the same analysis again."""
+        self._symbolic = None
+
     def _analyse_keys(self, keys, n, data):
         """CHOLMOD's symbolic factor of the lower-triangle pattern with sorted entry keys ``keys``."""
         import cvxopt

@@ -142,6 +142,12 @@ def _digest(*arrays) -> str:
     return h.hexdigest()
 
 
+# An idle pooled solver keeps its numeric factor up to this size; a larger one is let go and analysed again when
+# lent (same ordering, same analysis). Measured: the multilevel start's K = 4 factor of the 5186-vertex limb (0.49
+# GB) was held through the full K = 8 solve (0.7 GB of its 3.4 GB peak); its analysis again takes 0.5 s.
+POOLED_FACTOR_BYTES = 0.1e9
+
+
 class _AnalysedSolvers:
     """KKT factorisations of one pattern, analysed once: the ordering and expected pattern of the first, and a
     pool of solvers whose symbolic analysis is done, each lent to one solve at a time (a cvxopt factor is
@@ -171,7 +177,8 @@ class _AnalysedSolvers:
         if spd is None:  # another solve holds the others: one more, with the ordering already made
             spd = SPDSolver(self.backend, ordering=self.ordering)
             spd._expected = self.expected
-            spd.analyse()
+        if spd._symbolic is None:
+            spd.analyse()  # a new solver, or one whose large factor was let go: the same analysis again
         keys = None if spd._symbolic is None else spd._symbolic[5]
         try:
             yield spd
@@ -179,6 +186,8 @@ class _AnalysedSolvers:
             # A solve whose matrices left the expected pattern grew the analysis: such a solver is not put back,
             # so that every solve of this pattern starts from the same analysis (and the same rounding).
             if spd._symbolic is None or spd._symbolic[5] is keys:
+                if spd.factor_bytes() > POOLED_FACTOR_BYTES:
+                    spd.release()
                 with self._lock:
                     self._idle.append(spd)
 

@@ -72,6 +72,28 @@ def test_second_call_skips_ordering_and_analysis(sheet, monkeypatch):
     assert calls == {"order": 2, "analyse": 2}
 
 
+def test_an_idle_pooled_solver_lets_a_large_factor_go_and_analyses_the_same_again(monkeypatch, sheet):
+    import nric.space
+
+    A, B, F = sheet
+    analyse, calls = nric.linalg.SPDSolver.analyse, []
+
+    def counted_analyse(self):
+        calls.append(1)
+        return analyse(self)
+
+    monkeypatch.setattr(nric.linalg.SPDSolver, "analyse", counted_analyse)
+    monkeypatch.setattr(nric.space, "POOLED_FACTOR_BYTES", 0)  # every factor counts as large
+    space = ShapeSpace(F)
+    first = space.interpolate(A, B, 4)
+    (pool,) = space._analyses._data.values()
+    assert [spd._symbolic for spd in pool._idle] == [None]  # idle: no factor held
+    second = space.interpolate(A, B, 4)
+    assert len(calls) == 2  # analysed again for the second solve, not ordered again
+    assert second.iterations == first.iterations
+    np.testing.assert_allclose(second.vertices, first.vertices, rtol=0, atol=1e-12)
+
+
 def test_pattern_cache_is_bounded(sheet):
     A, B, F = sheet
     space = ShapeSpace(F, cache_size=1)
