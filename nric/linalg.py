@@ -61,17 +61,29 @@ class PatternAssembler:
             raise ValueError(f"rows and cols must have the same length, got {rows.shape} and {cols.shape}")
         self.shape = (int(shape[0]), int(shape[1]))
         key = rows * self.shape[1] + cols
-        uniq, self._slot = np.unique(key, return_inverse=True)
+        uniq, slot = np.unique(key, return_inverse=True)
         self.nnz = len(uniq)
+        # int32 where it fits: what scipy stores the matrices' indices in, so each csr() shares the structure's
+        # arrays instead of copying them, and the slot of every contribution takes half the memory (the path
+        # Hessian of the finger at K = 16: 6.8M contributions to 4.1M entries, 154 -> 49 MB).
+        index = np.int32 if max(self.shape + (len(key), self.nnz)) < 2**31 else np.int64
+        self._slot = slot.astype(index)
         r, c = np.divmod(uniq, self.shape[1])
-        self.rows, self.cols = r, c
-        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(r, minlength=self.shape[0]))]).astype(np.int64)
-        self.indices = c.astype(np.int64)
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(r, minlength=self.shape[0]))]).astype(index)
+        self.indices = c.astype(index)
 
     def values(self, coo_values) -> np.ndarray:
         """Summed values in CSR order."""
+        data = np.zeros(self.nnz)
+        self.add_values(data, coo_values)
+        return data
+
+    def add_values(self, data, coo_values, start: int = 0) -> None:
+        """Add the contributions ``start, start + 1, ...`` (``coo_values``, in the coordinates' order) into
+        ``data`` in place, each into its entry in the order given (so that values given in parts sum exactly as
+        given at once)."""
         v = np.asarray(coo_values, dtype=np.float64).ravel()
-        return np.bincount(self._slot, weights=v, minlength=self.nnz)
+        np.add.at(data, self._slot[start:start + len(v)], v)
 
     def assemble(self, coo_values) -> sp.csr_matrix:
         return self.csr(self.values(coo_values))

@@ -237,17 +237,22 @@ class ShapeProblem:
     def _assemble_hessian(self, blocks) -> sp.csr_matrix:
         if self.structure.hessian is None:
             self.structure.hessian = self._build_hessian_pattern(blocks)
-        assembler, picks = self.structure.hessian
-        vals = []
+        assembly, picks = self.structure.hessian
+        assembler = assembly.assembler
+        # One block's contributions at a time into the entries (not all of them joined first: on the finger at
+        # K = 32 that was three or four copies of 13M contributions at once), summed in the same order.
+        data = np.zeros(assembler.nnz)
+        start = 0
         w = None if self.pair_weights is None else self.pair_weights[:, None]
         for key, mask, transpose_too in picks:
             v = blocks[key][2]
             v = v.numpy() if isinstance(v, torch.Tensor) else np.asarray(v)
-            v = (v.reshape(len(self.pairs), -1) if w is None else w * v.reshape(len(self.pairs), -1))[mask]
-            vals.append(v)
-            if transpose_too:
-                vals.append(v)
-        return assembler.assemble(self.scale * np.concatenate(vals))
+            v = v.reshape(len(self.pairs), -1)
+            v = self.scale * (v if w is None else w * v)[mask]
+            for _ in range(2 if transpose_too else 1):
+                assembler.add_values(data, v, start)
+                start += len(v)
+        return assembler.csr(data)
 
     def hessian_structure(self):
         """The Hessian's assembly, built now from the energy's block patterns (without evaluating it)."""
@@ -496,9 +501,11 @@ class NRICShapeProblem(ShapeProblem):
         # through pos (monotone) that order is still row-major sorted.
         indptr_block = np.concatenate([[0], np.cumsum(counts)])
         nnz = len(rows_b)
-        indptr = np.concatenate([indptr_block[:-1] + b * nnz for b in range(nb)] + [[nb * nnz]]).astype(np.int64)
-        indices = np.concatenate([pc + b * self.n_free for b in range(nb)] + [np.zeros(0, np.int64)]).astype(np.int64)
         n_cols = nb * self.n_free
+        # int32 where it fits, as scipy stores it: the matrices of every iteration share these arrays
+        index = np.int32 if max(nb * nnz, n_cols, nb * n_rows_b) < 2**31 else np.int64
+        indptr = np.concatenate([indptr_block[:-1] + b * nnz for b in range(nb)] + [[nb * nnz]]).astype(index)
+        indices = np.concatenate([pc + b * self.n_free for b in range(nb)] + [np.zeros(0, np.int64)]).astype(index)
         return indptr, indices, (nb * n_rows_b, n_cols), (None if keep.all() else np.flatnonzero(keep))
 
 
@@ -555,11 +562,9 @@ def path_shapes(y_start, y_end, n_steps: int, y_held=None) -> np.ndarray:
 
 
 class _HessianAssembly:
-    """A PatternAssembler whose last ``n_diag`` coordinates are structural zeros on the diagonal."""
+    """A PatternAssembler whose last ``n_diag`` coordinates are structural zeros on the diagonal (no values
+    arrive for them)."""
 
     def __init__(self, assembler: PatternAssembler, n_diag: int):
         self.assembler = assembler
         self.n_diag = n_diag
-
-    def assemble(self, values) -> sp.csr_matrix:
-        return self.assembler.assemble(np.concatenate([values, np.zeros(self.n_diag)]))
