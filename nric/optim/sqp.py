@@ -47,6 +47,10 @@ __all__ = ["kkt_newton", "analyse_kkt"]
 # M^-1 (nric.time_multigrid) asks for its own (TimeMultigridSolver.rho_ratio).
 DEFAULT_RHO_RATIO = 1e4
 _MULTIPLIER_DAMPING = 1e-4  # relative to the mean diagonal of J J^T, see _MultiplierProjector
+# Constraints from which the projector's J J^T gets a METIS ordering (CHOLMOD keeps the better of it and AMD):
+# closed surfaces of 10242 / 5186 vertices at K = 4 / 8 (92k / 109k rows): 24 / 18 % fewer factor entries (38.5M
+# -> 29.3M), each factorisation 1.57 -> 1.27 s, for 0.85 s of METIS once; the finger (open) gains nothing.
+_PROJECTOR_ORDERING_ROWS = 50000
 _ROUNDING = 16 * np.finfo(np.float64).eps  # relative size of a predicted change that rounding can hide
 
 
@@ -920,6 +924,9 @@ class _MultiplierProjector:
 
     def update(self, J):
         JJt = (J @ J.T).tocsr()
+        n = JJt.shape[0]
+        if n >= _PROJECTOR_ORDERING_ROWS and (self.spd.ordering is None or len(self.spd.ordering) != n):
+            self.spd.ordering = nested_dissection_order(JJt)  # once per size: the pattern is the solve's
         d = max(float(JJt.diagonal().mean()), 1e-300)
         try:
             self.factor = self.spd.factorize(JJt + _MULTIPLIER_DAMPING * d * sp.identity(JJt.shape[0], format="csr"))
