@@ -289,3 +289,51 @@ def test_chunked_derivatives_equal_the_batched_ones(first_step, monkeypatch):
     for A, B in ((H1, H2), (HC1, HC2)):
         assert np.array_equal(A.indptr, B.indptr) and np.array_equal(A.indices, B.indices)
         assert np.allclose(B.data, A.data, rtol=1e-14, atol=1e-14 * np.abs(A.data).max())
+
+
+def test_tracked_minres_is_scipys_minres_and_carries_the_linear_image():
+    """The Schur MINRES of an iterative M^-1 (sqp._minres_tracked): scipy's iterates from the same start, on a
+    singular and slightly inconsistent system like the Schur complement of redundant constraints, and ``u(d)``
+    built along with ``d`` for a linear ``u``."""
+    from scipy.sparse.linalg import LinearOperator, minres
+
+    from nric.optim.sqp import _minres_tracked
+
+    rng = np.random.default_rng(4)
+    n, rank = 60, 54
+    Q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+    S = (Q[:, :rank] * np.geomspace(1e-3, 1.0, rank)) @ Q[:, :rank].T + 1e-12 * np.eye(n)
+    U = rng.standard_normal((n + 7, n))
+    b = S @ rng.standard_normal(n) + 1e-6 * Q[:, -1]  # a small part outside the range
+    x0, rho = rng.standard_normal(n), 3.0
+    for rtol, its in ((1e-4, 200), (1e-5, 200), (1e-3, 3), (1e-8, 30)):  # converged, and stopped at max_iter
+        d, d_u, k = _minres_tracked(lambda v: (S @ v, U @ v), b - S @ x0, x0, rho, rtol, its)
+        count = []
+        ref, _ = minres(LinearOperator((n, n), matvec=lambda v: S @ v), b, x0=x0, rtol=rtol, maxiter=its,
+                        M=LinearOperator((n, n), matvec=lambda v: rho * v), callback=count.append)
+        assert k == len(count)
+        np.testing.assert_allclose(x0 + d, ref, rtol=0, atol=1e-12 * np.linalg.norm(ref))
+        np.testing.assert_allclose(d_u, U @ d, rtol=0, atol=1e-12 * np.linalg.norm(U @ d))
+
+
+def test_the_multigrid_kkt_step_is_the_exact_kkt_step(first_step):
+    """_solve_kkt with PCG solves (two fewer than with a factor: the start residual and the final step come from
+    the Schur products) gives the direct factor's step and multipliers to the inexact Newton tolerance."""
+    from nric.linalg import SPDSolver
+    from nric.optim.sqp import _solve_kkt
+
+    problem, M, J, rho = first_step
+    rng = np.random.default_rng(5)
+    g, c, lam = rng.standard_normal(M.shape[0]), 1e-3 * rng.standard_normal(J.shape[0]), np.zeros(J.shape[0])
+    exact = SPDSolver().factorize(M)
+    dx_ref, lam_ref = _solve_kkt(exact, J, rho, g, c, lam, rtol=1e-12, max_iter=500)
+    for rtol in (1e-3, 1e-6, 1e-8):
+        factor = TimeMultigridSolver.for_problem(problem).factorize(M, J, rho)
+        dx, lam_new = _solve_kkt(factor, J, rho, g, c, lam, rtol=rtol)
+        assert factor.tol == max(rtol / 10, 1e-12)  # the step's tolerance is restored
+        # the linearised KKT conditions to the levels the former path (a fresh final solve) reached: measured
+        # stationarity 1.7 rtol |g|, constraints <= 0.3 rtol |c|, dx 0.1 rtol |dx| or better
+        stationarity = M @ dx - J.T @ lam_new + g + rho * (J.T @ c)
+        assert np.linalg.norm(stationarity) <= 3 * rtol * np.linalg.norm(g)
+        assert np.linalg.norm(J @ dx + c) <= 10 * rtol * np.linalg.norm(c)
+        assert np.linalg.norm(dx - dx_ref) <= rtol * np.linalg.norm(dx_ref)

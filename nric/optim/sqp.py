@@ -884,9 +884,10 @@ def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60, anc
         if residual_floor > 0 and lam_norm > 0:
             rtol = min(max(rtol, residual_floor * rho / lam_norm), 1e-3)
         if step_tol is not None:
-            # The Schur iteration's products and right-hand side need a tenth of its own (floored) tolerance,
-            # not of the step's: finger K = 8, last step, 11 -> 9 PCG iterations a product.
-            factor.tol = max(rtol / 10, step_tol)
+            dx, lam, its = _schur_minres_tracked(factor, J, rho, base, c, lam, rtol, max_iter, anchor, step_tol)
+            if stats is not None:
+                stats.n_inner_iterations += 2 + its
+            return dx, lam
         r_target = -c + J @ factor.solve(base)
         counter = [0]
 
@@ -899,13 +900,113 @@ def _solve_kkt(factor, J, rho, g, c, lam, stats=None, rtol=0.0, max_iter=60, anc
         S = LinearOperator((m, m), matvec=lambda v: J @ factor.solve(J.T @ v) + delta * v, dtype=np.float64)
         P = LinearOperator((m, m), matvec=lambda v: rho * v, dtype=np.float64)
         lam, _ = minres(S, r_target, x0=lam, rtol=rtol, maxiter=max_iter, M=P, callback=count)
-        if step_tol is not None:
-            factor.tol = step_tol  # the step itself at the step's tolerance
         dx = factor.solve(J.T @ lam - base)
         n_solves += 2 + counter[0]
     if stats is not None:
         stats.n_inner_iterations += n_solves
     return dx, lam
+
+
+def _schur_minres_tracked(factor, J, rho, base, c, lam, rtol, max_iter, anchor, step_tol):
+    """The multiplier refinement of :func:`_solve_kkt` for an iterative ``M^-1`` (``factor.tol``: the step's
+    tolerance ``step_tol``): ``(dx, lam, iterations)``.
+
+    The same MINRES from the same start as there, with two PCG solves fewer per Newton step: the residual at
+    the start comes from the one solve ``dx(lam) = M^-1 (J^T lam - base)`` (not from ``M^-1 base`` and the
+    product at the start apart), and the final ``dx`` is not solved for again: every Schur product
+    ``J M^-1 J^T v`` has ``M^-1 J^T v`` in hand, and the recurrence that combines the ``v`` into the multipliers'
+    correction combines those into the step's (``dx`` is linear in ``lam``). The step's accuracy is the former
+    one's (test_time_multigrid). PCG iterations of whole solves, one thread: plate4SD K = 14 102 -> 66 (5 Newton
+    steps both, 16-18 -> 13.5-14 s), finger K = 8 108 -> 61, K = 16 162 -> 63 (5 -> 4 steps, 78.6 -> 48.7 s)."""
+    delta = 1e-10 / rho if anchor is not None else 0.0
+    dx = factor.solve(J.T @ lam - base)  # at the step's tolerance: it carries the step
+    residual = -c - J @ dx
+    if delta:
+        residual = residual - delta * (lam - anchor)
+    # The products need a tenth of the iteration's own (floored) tolerance, not of the step's: finger K = 8,
+    # last step, 11 -> 9 PCG iterations a product.
+    factor.tol = max(rtol / 10, step_tol)
+
+    def product(v):
+        u = factor.solve(J.T @ v)
+        return J @ u + delta * v, u
+
+    try:
+        d_lam, d_dx, its = _minres_tracked(product, residual, lam, rho, rtol, max_iter)
+    finally:
+        factor.tol = step_tol
+    return dx + d_dx, lam + d_lam, its
+
+
+def _minres_tracked(product, b, x0, rho, rtol, max_iter):
+    """MINRES for ``S d = b`` (``S`` symmetric, preconditioned by ``rho I``), the correction ``d`` to ``x0``:
+    ``(d, d_u, iterations)``, where ``product(v)`` returns ``(S v, u(v))`` for a linear ``u`` and ``d_u`` is
+    ``u(d)`` built along with ``d``.
+
+    Paige and Saunders' recurrences and stopping tests as in :func:`scipy.sparse.linalg.minres` started from
+    ``x0`` (its tests measure the iterate ``x0 + d``), so it stops where that would."""
+    eps = np.finfo(np.float64).eps
+    n = len(b)
+    d, d_u = np.zeros(n), None
+    r1 = b.copy()
+    y = rho * r1
+    beta1 = float(r1 @ y)
+    if beta1 <= 0 or float(np.linalg.norm(b)) == 0:
+        return d, 0.0, 0
+    beta1 = np.sqrt(beta1)
+    oldb, beta, dbar, epsln, phibar = 0.0, beta1, 0.0, 0.0, beta1
+    tnorm2, gmax, gmin, cs, sn = 0.0, 0.0, np.finfo(np.float64).max, -1.0, 0.0
+    w, w2 = np.zeros(n), np.zeros(n)
+    wu = wu2 = 0.0
+    r2 = r1
+    istop, itn = 0, 0
+    while itn < max_iter:  # MINRES iterations
+        itn += 1
+        v = (1.0 / beta) * y
+        y, u = product(v)
+        if itn >= 2:
+            y = y - (beta / oldb) * r1
+        alfa = float(v @ y)
+        y = y - (alfa / beta) * r2
+        r1, r2 = r2, y
+        y = rho * r2
+        oldb, beta = beta, float(r2 @ y)
+        if beta < 0:
+            raise NRICInternalError("MINRES: the Schur complement is not symmetric")
+        beta = np.sqrt(beta)
+        tnorm2 += alfa ** 2 + oldb ** 2 + beta ** 2
+        if itn == 1 and beta / beta1 <= 10 * eps:
+            istop = -1  # the Krylov space is exhausted: stop after this iteration
+        oldeps = epsln
+        delta = cs * dbar + sn * alfa
+        gbar = sn * dbar - cs * alfa
+        epsln = sn * beta
+        dbar = -cs * beta
+        root = float(np.hypot(gbar, dbar))
+        gamma = max(float(np.hypot(gbar, beta)), eps)
+        cs, sn = gbar / gamma, beta / gamma
+        phi, phibar = cs * phibar, sn * phibar
+        w1, w2 = w2, w
+        w = (v - oldeps * w1 - delta * w2) / gamma
+        wu1, wu2 = wu2, wu
+        wu = (u - oldeps * wu1 - delta * wu2) / gamma
+        d = d + phi * w
+        d_u = phi * wu if d_u is None else d_u + phi * wu
+        gmax, gmin = max(gmax, gamma), min(gmin, gamma)
+        Anorm = np.sqrt(tnorm2)
+        ynorm = float(np.linalg.norm(x0 + d))
+        test1 = np.inf if ynorm == 0 or Anorm == 0 else phibar / (Anorm * ynorm)
+        test2 = np.inf if Anorm == 0 else root / Anorm
+        if istop == 0:
+            if 1 + test2 <= 1 or test2 <= rtol:
+                istop = 2
+            if 1 + test1 <= 1 or test1 <= rtol:
+                istop = 1
+            if gmax / gmin >= 0.1 / eps or Anorm * ynorm * eps >= beta1:
+                istop = 4
+        if istop != 0:
+            break
+    return d, (0.0 if d_u is None else d_u), itn
 
 
 class _MultiplierProjector:
