@@ -5,7 +5,7 @@ Two ways to solve the Newton systems of a path of ``K - 1`` inner shapes:
 * ``"direct"``: one Cholesky factor of the whole path's KKT matrix. Cheapest for small ``K * E``, but its fill
   grows like ``(K - 1)^1.8`` (finger: 0.1 / 0.5 / 2 / ~7 GB at K = 4 / 8 / 16 / 32);
 * ``"multigrid"``: PCG with a V-cycle in time over per-shape factors (:mod:`nric.time_multigrid`), memory linear
-  in ``K`` (about ``2 (K - 1)`` factors of one shape), more work per Newton step.
+  in ``K`` (about ``4/3 (K - 1)`` factors of one shape: the coarse levels coarsen by four), more work per Newton step.
 
 :func:`plan_linear_solver` sizes both before any numeric factorisation: the per-shape factor from CHOLMOD's
 symbolic analysis of one block (exact: the ``xsize`` CHOLMOD allocates), the whole-path factor first from a model

@@ -6,7 +6,7 @@ block tridiagonal in time and ``J`` block diagonal. The whole-path Cholesky fact
 (finger: 0.5 GB at K = 8, 2 GB at K = 16, about 7 GB at K = 32). :class:`TimeMultigridSolver` replaces it by
 per-shape factors: ``solve(b)`` runs preconditioned CG on ``M``, with a symmetric V(1,1) cycle in time
 
-* levels ``K -> ceil(K/2) -> ... -> 2`` on nested time grids (the coarse nodes are fine nodes
+* levels ``K -> ceil(K/4) -> ... -> 2`` on nested time grids (:data:`COARSENING`; the coarse nodes are fine nodes
   ``round(j K / Kc)``, so every level stays block tridiagonal with blocks of the per-shape pattern);
 * smoother: a forward block Gauss-Seidel sweep before the coarse correction, a backward one after (exact
   solves with the diagonal blocks, which carry ``rho J_k^T J_k`` exactly);
@@ -49,11 +49,22 @@ __all__ = ["TimeMultigridSolver", "TimeMultigridFactor", "time_grids", "time_int
 _FULL_ORDERING_SIZE = 20000  # as nric.optim.sqp: METIS on every unknown from this block size on, else on groups
 
 
-def time_grids(K: int) -> list[int]:
-    """The segments of every level of the V-cycle in time: ``[K, ceil(K/2), ..., 2]`` (``[K]`` for ``K <= 2``)."""
+# Segments of a level per segment of the next coarser one. 4, not 2: a coarse level costs a factorisation per
+# shape at every Newton step, and halving made them 40 % of all (finger K = 32: 26 of 57). Measured against 2,
+# same Newton steps and energies: PCG iterations 106 -> 122 (finger K = 32), 66 -> 82 (plate4SD K = 14), wall
+# 136.7 -> 132.7 s / 13.7 -> 12.1 s, peak 3.55 -> 3.15 GB / 0.95 -> 0.91 GB; the 5186-vertex limb K = 8: 72 -> 64
+# s, 2.58 -> 2.39 GB. 8 doubled the PCG iterations (plate4SD: 152); 3 was within noise of 4 in time (finger K =
+# 16: 46.3 against 50.7 s) with more factors.
+COARSENING = 4
+
+
+def time_grids(K: int, coarsening: int | None = None) -> list[int]:
+    """The segments of every level of the V-cycle in time: ``[K, ceil(K/c), ..., 2]`` with ``c`` the
+    ``coarsening`` (default :data:`COARSENING`; ``[K]`` for ``K <= 2``)."""
+    c = COARSENING if coarsening is None else int(coarsening)
     grids = [int(K)]
     while grids[-1] > 2:
-        grids.append((grids[-1] + 1) // 2)
+        grids.append(max(2, -(-grids[-1] // c)))
     return grids
 
 

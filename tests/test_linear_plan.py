@@ -102,7 +102,7 @@ def test_plan_sizes_both_and_keeps_the_budget(steady_memory):
     free = linear_plan.plan_linear_solver(problem, "auto")
     direct, multigrid = free.predicted_peak_bytes["direct"], free.predicted_peak_bytes["multigrid"]
     assert free.choice == "direct" and free.basis["shape_factor"] == "CHOLMOD symbolic analysis"
-    assert free.basis["factors_multigrid"] == 13 + 6 + 3 + 1  # every level of K = 14 -> 7 -> 4 -> 2
+    assert free.basis["factors_multigrid"] == 13 + 3 + 1  # every level of K = 14 -> 4 -> 2
     assert 300_000_000 < multigrid < direct
     between = (direct + multigrid) / 2 / 1e9
     tight = linear_plan.plan_linear_solver(problem, "auto", max_memory=between)

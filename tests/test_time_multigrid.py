@@ -11,7 +11,7 @@ from nric.linalg import NotPositiveDefiniteError
 from nric.optim import kkt_newton
 from nric.optim.sqp import _AugmentedSystem
 from nric.space import ShapeSpace, check_interpolate_options, to_nric
-from nric.time_multigrid import TimeMultigridSolver, pcg, time_interpolation
+from nric.time_multigrid import TimeMultigridSolver, pcg, time_grids, time_interpolation
 
 
 def _pair(name):
@@ -62,18 +62,27 @@ def _reference_interpolation(K, Kc):
 
 @pytest.mark.parametrize("K", [3, 4, 5, 7, 8, 14, 16, 33])
 def test_time_interpolation_nested_hats(K):
-    Kc = (K + 1) // 2
-    W = time_interpolation(K, Kc)
-    np.testing.assert_array_equal(W, _reference_interpolation(K, Kc))
-    # each fine node between two consecutive coarse nodes: W^T T W of a tridiagonal T is tridiagonal again
-    T = np.diag(np.ones(K - 1)) + np.diag(np.ones(K - 2), 1) + np.diag(np.ones(K - 2), -1)
-    C = W.T @ T @ W
-    assert np.all(np.triu(C, 2) == 0)
+    for Kc in sorted({(K + 1) // 2, max(2, (K + 3) // 4)}):  # halved, and the default coarsening by four
+        W = time_interpolation(K, Kc)
+        np.testing.assert_array_equal(W, _reference_interpolation(K, Kc))
+        # each fine node between two consecutive coarse nodes: W^T T W of a tridiagonal T is tridiagonal again
+        T = np.diag(np.ones(K - 1)) + np.diag(np.ones(K - 2), 1) + np.diag(np.ones(K - 2), -1)
+        C = W.T @ T @ W
+        assert np.all(np.triu(C, 2) == 0)
 
 
-def test_coarse_operator_is_the_kkt_coarse_operator(first_step):
+def test_default_time_grids_coarsen_by_four():
+    assert [time_grids(K) for K in (2, 3, 5, 8, 14, 16, 32)] == [[2], [3, 2], [5, 2], [8, 2], [14, 4, 2], [16, 4, 2],
+                                                               [32, 8, 2]]
+    assert time_grids(8, coarsening=2) == [8, 4, 2]
+
+
+def test_coarse_operator_is_the_kkt_coarse_operator(first_step, monkeypatch):
     """The block-wise coarse level equals P^T H_L P + rho sum_j J_c,j^T J_c,j / N_j formed from whole-path
-    products (what the research prototype did)."""
+    products (what the research prototype did); halving the grid, so that the coarse level has several blocks."""
+    import nric.time_multigrid
+
+    monkeypatch.setattr(nric.time_multigrid, "COARSENING", 2)
     problem, M, J, rho = first_step
     solver = TimeMultigridSolver.for_problem(problem)
     solver.keep_blocks = True
@@ -220,7 +229,7 @@ def test_multigrid_interpolation_matches_direct(name):
     assert mg.max_integrability_violation <= 1e-9
     assert mg.settings["linear_solver"] == "multigrid" and direct.settings["linear_solver"] == "direct"
     stats = mg.settings["linear_solver_stats"]
-    assert stats["pcg_iterations"] > 0 and stats["pcg_unconverged_solves"] == 0 and stats["time_levels"] == [8, 4, 2]
+    assert stats["pcg_iterations"] > 0 and stats["pcg_unconverged_solves"] == 0 and stats["time_levels"] == [8, 2]
     assert mg.solver_result.stats.n_krylov_iterations == stats["pcg_iterations"]
     assert direct.solver_result.stats.n_krylov_iterations == 0
     report = mg.report()
