@@ -53,8 +53,10 @@ _FULL_ORDERING_SIZE = 20000  # as nric.optim.sqp: METIS on every unknown from th
 # shape at every Newton step, and halving made them 40 % of all (finger K = 32: 26 of 57). Measured against 2,
 # same Newton steps and energies: PCG iterations 106 -> 122 (finger K = 32), 66 -> 82 (plate4SD K = 14), wall
 # 136.7 -> 132.7 s / 13.7 -> 12.1 s, peak 3.55 -> 3.15 GB / 0.95 -> 0.91 GB; the 5186-vertex limb K = 8: 72 -> 64
-# s, 2.58 -> 2.39 GB. 8 doubled the PCG iterations (plate4SD: 152); 3 was within noise of 4 in time (finger K =
-# 16: 46.3 against 50.7 s) with more factors.
+# s, 2.58 -> 2.39 GB. 8 doubled the PCG iterations (plate4SD: 152). 3 lies between: 134.7 s / 3.33 GB, 13.9 s,
+# 64.2 s / 2.51 GB on those three. The price, from the linear blend (not the default start from K = 8 on these
+# meshes): the finger's early, loose steps take more Newton steps, K = 8 7 -> 10 (20.9 -> 28.7 s; by 3: 8, 21.7 s),
+# K = 16 9 -> 10 (61.4 -> 73.4 s).
 COARSENING = 4
 
 
