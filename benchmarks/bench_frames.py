@@ -13,7 +13,8 @@ peak memory, the linear solver that ran, Newton iterations, KKT matrices factori
 (``n_inner_iterations``), PCG iterations in total, per Newton step and per solve, the multilevel start's seconds,
 path energy and its relative difference to the direct solver's, max |G|. At the end, per variant, the exponents of
 wall time and peak memory fitted against K (log-log least squares over the K that ran). ``limb``: the stress
-suite's 5186-vertex capsule, its limb bent 120 degrees (generated). Writes benchmarks/results/bench_frames.csv
+suite's 5186-vertex capsule, its limb bent 120 degrees (generated); ``scan40k``: a noisy 40962-vertex closed
+surface bent smoothly (generated, :func:`_noisy_closed_surface`; K = 4 needs about 10-13 GB). Writes benchmarks/results/bench_frames.csv
 (``--csv``), the fits to ``..._fit.csv`` and, with ``--plot``, ``....png``.
 """
 
@@ -50,10 +51,28 @@ def _meshes(case: str):
 
         V, F = shapes.capsule(64, 82, radius=0.2, length=3.0)  # tests/stress/cases.py limb_case(64, 82)
         return V, shapes.bend_limb(V, np.deg2rad(120.0), joint=1.6, width=0.6), F
+    if case == "scan40k":
+        return _noisy_closed_surface(6)
     a, b = CASES[case]
     A, F = load_mesh(SHARED / a)
     B, _ = load_mesh(SHARED / b)
     return A, B, F
+
+
+def _noisy_closed_surface(level: int, noise: float = 0.15, seed: int = 7):
+    """Issue 17's mesh-size case: an icosphere (level 6: 40962 vertices) with scan-like noise, each vertex pushed
+    along its normal by ``noise`` times the mean edge length (Gaussian), stretched to an ellipsoid 0.5 x 0.5 x 1.5,
+    and as B the same bent smoothly by 1.2 rad about z (a global deformation: the region rule does not apply)."""
+    import numpy as np
+
+    from nric import shapes
+
+    V, F = shapes.icosphere(level)
+    normals = V / np.linalg.norm(V, axis=1, keepdims=True)
+    mean_edge = np.linalg.norm(V[F] - V[np.roll(F, 1, axis=1)], axis=2).mean()
+    rng = np.random.default_rng(seed)
+    A = (V + (noise * mean_edge * rng.standard_normal(len(V)))[:, None] * normals) * np.array([0.5, 0.5, 1.5])
+    return A, shapes.bend(A, 1.2, axis=2), F
 
 
 def run_one(case: str, K: int, variant: str) -> dict:
@@ -123,7 +142,7 @@ def _plot(rows, path: Path, case: str) -> None:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--case", default="finger", choices=(*CASES, "limb"))
+    ap.add_argument("--case", default="finger", choices=(*CASES, "limb", "scan40k"))
     ap.add_argument("--steps", default="4,8,16,32")
     ap.add_argument("--variants", "--solvers", dest="variants", default="direct,multigrid,auto,auto+multilevel")
     ap.add_argument("--skip-direct-above", type=int, default=16,
