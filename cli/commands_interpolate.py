@@ -48,9 +48,9 @@ def add_parsers(subparsers) -> None:
     p.add_argument("--linear-solver", choices=("auto", "direct", "multigrid"), default="auto",
                    help="for --solver kkt: direct (one Cholesky factor of the whole path), multigrid (PCG with "
                         "a V-cycle in time over per-shape factors: memory linear in K), or auto (default: "
-                        "both sized before factorising; direct while its factor is small or under 3x the "
-                        "per-shape factors together (K < 7), multigrid beyond or where direct does not fit "
-                        "--max-memory; report.json says which ran and why)")
+                        "both sized before factorising; direct while its factor is small, or under 3x the "
+                        "per-shape factors together (K < 7) and under 0.5 GB; multigrid beyond or where direct "
+                        "does not fit --max-memory; report.json says which ran and why)")
     p.add_argument("--max-memory", type=float, default=None, metavar="GB",
                    help="peak memory this run may reach, in GB (default: what it holds plus 80%% of the "
                         "available memory); a linear solver predicted not to fit is not started, and when none "

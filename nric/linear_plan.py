@@ -39,6 +39,12 @@ WHOLE_PATH_FILL = (1.3, 1.8)  # factor entries ~ 1.3 * (one shape's factor entri
 # 2.3 at K = 4, 2.9 at K = 6, 3.3 at K = 7, 3.9 at K = 8, 5.7 at K = 14) ...
 DIRECT_TO_MULTIGRID_RATIO = 3.0
 DIRECT_SMALL_BYTES = 0.25e9  # ... and more than this (small factors: the direct solve is fastest)
+# ... or, from K = 4 (the ratio 2.3), a whole-path factor over DIRECT_LARGE_BYTES: on large meshes the factor's flops
+# outgrow its entries. Measured at K = 4, direct / multigrid, s (model factor): the 2562-vertex sphere 8.8 / 10.0
+# (0.32 GB), the 5186-vertex limb 23.4 / 18.6 (0.55 GB), a 10242-vertex noisy closed surface 44.2 / 24.7 (1.2 GB),
+# its 40962-vertex version 310 / 178 (5.9 GB; 10.8 / 8.2 GB peak); the finger (0.15 GB) 7.0 / 6.9.
+DIRECT_TO_MULTIGRID_RATIO_LARGE = 2.0
+DIRECT_LARGE_BYTES = 0.5e9
 BYTES_PER_ENTRY = 95.0  # the rest of a solve, per entry of the H, HC, J structures (see the docstring)
 MULTIGRID_BLOCK_ARRAYS = 2  # float64 arrays of one block pattern per inner shape beyond the rest (coarse levels)
 FACTOR_OVERHEAD = 1.1  # CHOLMOD's integer structure and workspace beyond the factor's values
@@ -125,6 +131,10 @@ def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memor
         plan.choice = "multigrid"
         plan.reason = (f"auto: the whole-path factor ({_gb(direct_factor)}) is {ratio:.1f} x the per-shape factors "
                        f"together (> {DIRECT_TO_MULTIGRID_RATIO:g}: multigrid is as fast or faster there); {needs}")
+    elif fits["multigrid"] and ratio > DIRECT_TO_MULTIGRID_RATIO_LARGE and direct_factor > DIRECT_LARGE_BYTES:
+        plan.choice = "multigrid"
+        plan.reason = (f"auto: the whole-path factor ({_gb(direct_factor)}, {ratio:.1f} x the per-shape factors) is "
+                       f"large (> {_gb(DIRECT_LARGE_BYTES)}: multigrid is faster there); {needs}")
     else:
         plan.choice = "direct"
         plan.reason = (f"auto: the whole-path factor ({_gb(direct_factor)}, {ratio:.1f} x the per-shape factors) "

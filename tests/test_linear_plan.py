@@ -117,6 +117,19 @@ def test_plan_sizes_both_and_keeps_the_budget(steady_memory):
 
 
 @needs_cvxopt
+def test_auto_takes_the_multigrid_for_a_large_factor_from_k_4_but_not_below(steady_memory, monkeypatch):
+    """The size rule (DIRECT_LARGE_BYTES, measured on meshes of 5k-40k vertices): at K = 4 (ratio 2.3) a large
+    whole-path factor goes to the multigrid; at K = 3 (ratio 1.5) and for a small factor the direct one stays."""
+    large = linear_plan.DIRECT_LARGE_BYTES
+    monkeypatch.setattr(linear_plan, "DIRECT_LARGE_BYTES", 1.0)  # every factor of the small plate counts as large
+    four = linear_plan.plan_linear_solver(_plate_problem(4)[0], "auto")
+    assert four.choice == "multigrid" and "is large" in four.reason
+    assert linear_plan.plan_linear_solver(_plate_problem(3)[0], "auto").choice == "direct"
+    monkeypatch.setattr(linear_plan, "DIRECT_LARGE_BYTES", large)
+    assert linear_plan.plan_linear_solver(_plate_problem(4)[0], "auto").choice == "direct"
+
+
+@needs_cvxopt
 def test_the_direct_factor_is_confirmed_by_its_own_analysis(steady_memory):
     """After the whole-path analysis the exact size replaces the model; under "auto" a factor that turns out not
     to fit hands over to the multigrid, and an asked-for direct solver that does not fit is refused."""
