@@ -295,7 +295,7 @@ class ShapeProblem:
         # Keep the diagonal in the pattern so shifts never change the structure.
         diag = np.arange(self.n)
         assembler = PatternAssembler(np.concatenate([rows, diag]), np.concatenate([cols, diag]), (self.n, self.n))
-        return _HessianAssembly(assembler, len(diag)), picks
+        return _HessianAssembly(assembler), picks
 
 
 class PathProblem(ShapeProblem):
@@ -562,9 +562,8 @@ def path_shapes(y_start, y_end, n_steps: int, y_held=None) -> np.ndarray:
 
 
 class _HessianAssembly:
-    """A PatternAssembler whose last ``n_diag`` coordinates are structural zeros on the diagonal (no values
-    arrive for them)."""
+    """The path Hessian's PatternAssembler: the energy blocks' coordinates, then the diagonal as structural zeros
+    (no values arrive for those: shifts never change the structure)."""
 
-    def __init__(self, assembler: PatternAssembler, n_diag: int):
+    def __init__(self, assembler: PatternAssembler):
         self.assembler = assembler
-        self.n_diag = n_diag
