@@ -119,3 +119,31 @@ def process_budget_bytes(max_memory_gb: float | None = None) -> int:
     if max_memory_gb is None:
         return process_memory_bytes() + memory_budget_bytes(None)
     return memory_budget_bytes(max_memory_gb)
+
+
+_LIBC_TRIM = []  # [malloc_trim or None], looked up once
+
+
+def release_free_heap() -> None:
+    """Hand the C heap's free pages back to the system (glibc's ``malloc_trim``; a no-op elsewhere).
+
+    Freed blocks below glibc's mmap threshold (sparse products, per-block temporaries, CHOLMOD's workspaces)
+    stay in the heap, counted in the resident memory, until a later allocation reuses them: a Newton step of
+    the time multigrid met its new block data with 0.3-0.5 GB of such free heap (5186-vertex limb K = 16).
+    Called before the large allocations of a Newton step; takes milliseconds."""
+    if not _LIBC_TRIM:
+        trim = None
+        try:
+            import ctypes
+            import ctypes.util
+
+            name = ctypes.util.find_library("c")
+            if name:
+                trim = getattr(ctypes.CDLL(name), "malloc_trim", None)
+                if trim is not None:
+                    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+        except (ImportError, OSError, AttributeError):
+            trim = None
+        _LIBC_TRIM.append(trim)
+    if _LIBC_TRIM[0] is not None:
+        _LIBC_TRIM[0](0)

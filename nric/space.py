@@ -168,6 +168,13 @@ class _AnalysedSolvers:
         pool._idle.append(spd)
         return pool
 
+    def release_idle(self) -> None:
+        """Let the idle solvers' factors and analyses go (they are made again when lent: same ordering, same
+        analysis)."""
+        with self._lock:
+            for spd in self._idle:
+                spd.release()
+
     @contextlib.contextmanager
     def lend(self):
         from .linalg import SPDSolver
@@ -353,6 +360,12 @@ class ShapeSpace:
         pool = self._analyses.get(key, lambda: _AnalysedSolvers.build(problem, backend))
         with pool.lend() as spd:
             yield spd
+
+    def release_idle_factors(self) -> None:
+        """Let go of the factors (and symbolic analyses) that idle pooled KKT solvers hold; orderings stay, so a
+        later solve of those patterns only analyses again."""
+        for pool in self._analyses.values():
+            pool.release_idle()
 
     def solve(self, problem, x0, *, solver="kkt", tol=None, max_iter=None, spd_backend=None, callback=None,
               max_time=None, start_only=False, spd=None, linear_solver="direct"):
@@ -607,6 +620,10 @@ class _Job:
             return problem.path(result.x).numpy(), result
 
         Z, self.lam0, info = multilevel_start(solve, self.zA, self.zB, self.K)
+        # The start's own factors (its coarse path and the midpoints, kept in the space's pool for the next
+        # call of those patterns) are not needed by the full solve, which is the peak: let them go (5186-vertex
+        # limb K = 16: 0.16 GB). A later call analyses them again from the kept ordering (0.5 s).
+        self.space.release_idle_factors()
         self.start_seconds = time.perf_counter() - t_start
         s["start_multilevel"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in info.items()}
         return Z

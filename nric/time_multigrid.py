@@ -43,6 +43,7 @@ import scipy.sparse as sp
 
 from .errors import NRICError
 from .linalg import NotPositiveDefiniteError, PatternFactors, SPDSolver, nested_dissection_order
+from .memory import release_free_heap
 
 __all__ = ["TimeMultigridSolver", "TimeMultigridFactor", "time_grids", "time_interpolation", "pcg"]
 
@@ -152,9 +153,9 @@ class _Level:
     """One level of the hierarchy: ``nb`` diagonal blocks (factorised) and ``nb - 1`` upper off-diagonal
     blocks of a block tridiagonal SPD matrix, with block Gauss-Seidel sweeps."""
 
-    def __init__(self, pattern, Ad, Ao, factors, keep_diagonal=False):
+    def __init__(self, pattern, Ad, Ao, keep_diagonal=False):
         self.nb = len(Ad)
-        self.factors = factors
+        self.factors = None  # set by the owner once made (the block data Ao can go first)
         # The coupling blocks hold a fraction of the shared pattern (plate4SD: 12 % on the fine level, 22 % on
         # the coarse ones; the pattern also carries the diagonal blocks' constraint terms), so they are kept
         # compact: the products that are a third of a cycle's work cost that fraction, and the block data on
@@ -399,29 +400,30 @@ class TimeMultigridSolver:
         nb, nf, _ = self.layout
         nnz = self._pattern.nnz
         cache = self._block_maps.get(name)
-        if cache is not None and cache[0] is self._pattern and np.array_equal(cache[1], M.indptr) and \
-                np.array_equal(cache[2], M.indices):
-            near, target = cache[3:]  # the same structure as the last M (every Newton step, in practice)
+        if cache is not None and cache[0] is self._pattern and _same_array(cache[1], M.indptr) and \
+                _same_array(cache[2], M.indices):
+            far, target = cache[3:]  # the same structure as the last M (every Newton step, in practice)
         else:
-            br, bc, key, _ = _local_keys(M, nf)  # coo of a csr matrix keeps the order of M.data
-            d = bc - br
-            near = np.abs(d) <= 1
-            keep = near & (d >= 0)  # the lower blocks are the transposes of the upper ones
-            slot = self._pattern.slots(key[keep])
-            if slot is None:
+            mapped = self._block_map(M)
+            if mapped is None:
                 return None
-            # Per kept entry of M.data its flat position in the diagonal blocks (block k at k * nnz) or in the
-            # upper ones, the two apart so that the upper blocks can be freed without the diagonal ones (see
-            # _Level); int32 where that fits (8 bytes an entry with the entry numbers): kept for every later step.
-            index = np.int32 if max(len(M.data), nb * nnz) < 2**31 else np.int64
-            entry, upper = np.flatnonzero(keep), d[keep] == 1
-            flat = br[keep] * nnz + slot
-            target = (entry[~upper].astype(index), flat[~upper].astype(index), entry[upper].astype(index),
-                      flat[upper].astype(index))
-            near = None if near.all() else near
-            self._block_maps[name] = (self._pattern, M.indptr.copy(), M.indices.copy(), near, target)
-        if near is not None and np.any(M.data[~near] != 0):
+            far, target = mapped
+            # The structure arrays themselves, not copies: path problems hand every iteration's matrices the
+            # same (immutable) structure of their cache, so the check above is an identity test (limb K = 16:
+            # 0.12 GB of copies less).
+            self._block_maps[name] = (self._pattern, M.indptr, M.indices, far, target)
+        if far is not None and np.any(M.data[far] != 0):
             raise NRICError("TimeMultigridSolver: the matrix is not block tridiagonal in time")
+        if len(target) == 1:  # every block alike, block diagonal (see above)
+            values, slots = M.data.reshape(nb, -1), target[0]
+            Ad, Ao = subtract_from if subtract_from is not None else (np.zeros((nb, nnz)),
+                                                                      np.zeros((max(nb - 1, 0), nnz)))
+            for k in range(nb):  # loop over shapes (time): a block's temporaries at a time, not the path's
+                if subtract_from is not None:
+                    Ad[k, slots] -= values[k]
+                else:
+                    Ad[k, slots] = values[k]
+            return Ad, Ao
         diagonal_entry, diagonal_slot, upper_entry, upper_slot = target
         if subtract_from is not None:
             Ad, Ao = subtract_from
@@ -433,24 +435,65 @@ class TimeMultigridSolver:
         Ao.reshape(-1)[upper_slot] = M.data[upper_entry]
         return Ad, Ao
 
+    def _block_map(self, M):
+        """``(far, target)``: where the entries of ``M`` (canonical csr) go in the block data, or None if one lies
+        outside the block pattern. ``far``: entries beyond the block tridiagonal band (None: none), which must
+        be zero. ``target``: ``(diagonal_entry, diagonal_slot, upper_entry, upper_slot)``, per kept entry of
+        ``M.data`` its flat position in the diagonal blocks (block ``k`` at ``k * nnz``) or in the upper ones,
+        the two apart so that the upper blocks can be freed without the diagonal ones (see :class:`_Level`);
+        or ``(slot,)`` where ``M`` is block diagonal with every block stored alike (the constraint Hessian): one
+        block's slots serve all (limb K = 16: 19M entries, 0.15 GB of map less). int32 where that fits: the
+        map is kept for every later step. Made one block row at a time, so that its temporaries are a block
+        row's (limb K = 16: 1.2 GB for the constraint Hessian in one go)."""
+        nb, nf, _ = self.layout
+        nnz = self._pattern.nnz
+        index = np.int32 if max(len(M.data), nb * nnz) < 2**31 else np.int64
+        parts, far, alike = [], [], True
+        for k in range(nb):  # loop over block rows (time)
+            start, end = M.indptr[k * nf], M.indptr[(k + 1) * nf]
+            rows = np.repeat(np.arange(nf, dtype=np.int64), np.diff(M.indptr[k * nf:(k + 1) * nf + 1]))
+            column_block, cols = np.divmod(M.indices[start:end].astype(np.int64), nf)
+            d = column_block - k
+            keep = (d == 0) | (d == 1)  # the lower blocks are the transposes of the upper ones
+            far.append(start + np.flatnonzero(np.abs(d) > 1))
+            slot = self._pattern.slots(rows[keep] * nf + cols[keep])
+            if slot is None:
+                return None
+            entry, upper, slot = (start + np.flatnonzero(keep)).astype(index), d[keep] == 1, slot.astype(index)
+            alike = alike and len(entry) == end - start and not upper.any() and (
+                k == 0 or np.array_equal(slot, parts[0][1]))
+            parts.append((entry, slot, upper, k * nnz))
+        far = np.concatenate(far).astype(index)
+        far = far if len(far) else None
+        if alike and len(M.data) == nb * len(parts[0][1]):
+            return far, (parts[0][1],)
+        diagonal_entry = np.concatenate([e[~u] for e, _, u, _ in parts]).astype(index)
+        diagonal_slot = np.concatenate([o + sl[~u] for _, sl, u, o in parts]).astype(index)
+        upper_entry = np.concatenate([e[u] for e, _, u, _ in parts]).astype(index)
+        upper_slot = np.concatenate([o + sl[u] for _, sl, u, o in parts]).astype(index)
+        return far, (diagonal_entry, diagonal_slot, upper_entry, upper_slot)
+
     def _jacobian_blocks(self, J):
         """``(Jd, pattern)``: the shape blocks of the block diagonal ``J`` as data on their union pattern."""
         nb, nf, mb = self.layout
         J = _canonical(J)
         cache = self._jacobian_map
-        if cache is not None and np.array_equal(cache[0], J.indptr) and np.array_equal(cache[1], J.indices):
-            keep, br, slot, pattern, n_keys = cache[2:]
+        if cache is not None and _same_array(cache[0], J.indptr) and _same_array(cache[1], J.indices):
+            keep, flat, pattern, n_keys = cache[2:]
         else:
             br, bc, key, _ = _local_keys(J, nf, mb)
             keep = br == bc
             ukeys, slot = np.unique(key[keep], return_inverse=True)
-            br, n_keys = br[keep], len(ukeys)
+            n_keys = len(ukeys)
+            flat = br[keep] * n_keys + slot
+            flat = flat.astype(np.int32 if nb * n_keys < 2**31 else np.int64)
+            keep = None if keep.all() else keep
             pattern = np.divmod(ukeys, nf)
-            self._jacobian_map = (J.indptr.copy(), J.indices.copy(), keep, br, slot, pattern, n_keys)
-        if np.any(J.data[~keep] != 0):
+            self._jacobian_map = (J.indptr, J.indices, keep, flat, pattern, n_keys)  # references: see _blocks
+        if keep is not None and np.any(J.data[~keep] != 0):
             raise NRICError("TimeMultigridSolver: the constraint Jacobian is not block diagonal in time")
         Jd = np.zeros((nb, n_keys))
-        Jd[br, slot] = J.data[keep]
+        Jd.reshape(-1)[flat] = J.data if keep is None else J.data[keep]
         return Jd, pattern
 
     def _gram(self, jdata, jpattern):
@@ -498,11 +541,13 @@ class TimeMultigridSolver:
             self._set_pattern(M, J if has_J else None, old=self._pattern)
             blocks = self._blocks(M)
         Ad, Ao = blocks
-        Jd, jpattern, Hd = None, None, Ad
+        Jd, jpattern, Hd = None, None, None
         if nb > 1 and has_J:
             Jd, jpattern = self._jacobian_blocks(J)
             Hd = self._plus_penalty(Ad, Jd, jpattern, -rho)  # H_L's blocks (with the shift): rebuilt per level
-        return self._hierarchy(Ad, Ao, Hd, Jd, jpattern, rho)
+        parts = [Ad, Ao, Hd]
+        del Ad, Ao, Hd  # handed over (see _hierarchy)
+        return self._hierarchy(parts, Jd, jpattern, rho)
 
     def factorize_parts(self, H, HC, J, rho: float, shift: float = 0.0) -> TimeMultigridFactor:
         """:meth:`factorize` of ``M = H - HC + rho J^T J + shift I`` from its parts (``HC``, ``J`` may be None):
@@ -533,18 +578,18 @@ class TimeMultigridSolver:
 
         if self._pattern is None:
             self._set_pattern(union(), J if has_J else None)
+        release_free_heap()  # the last step's temporaries, before this step's block data (see nric.memory)
         parts = self._part_blocks(H, HC)
         if parts is None:  # a pattern wider than the analysed one: analyse again (not seen on path problems)
             self._set_pattern(union(), J if has_J else None, old=self._pattern)
             parts = self._part_blocks(H, HC)
-        Hd, Ao = parts
         if shift:
-            Hd[:, self._pattern.diagonal_slots] += shift
-        Jd, jpattern, Ad = None, None, Hd
-        if has_J:
-            Jd, jpattern = self._jacobian_blocks(J)
-            Ad = self._plus_penalty(Hd, Jd, jpattern, rho)
-        return self._hierarchy(Ad, Ao, Hd, Jd if nb > 1 else None, jpattern, rho)
+            parts[0][:, self._pattern.diagonal_slots] += shift
+        Jd, jpattern = self._jacobian_blocks(J) if has_J else (None, None)
+        # H_L's diagonal blocks become M's in place once the first coarse level has been read from them (one
+        # block-data array less at the peak: limb K = 16, 0.15 GB).
+        parts = [*parts, None]
+        return self._hierarchy(parts, Jd, jpattern, rho)
 
     def _plus_penalty(self, blocks, Jd, jpattern, rho):
         """A copy of the diagonal ``blocks`` plus ``rho J_k^T J_k`` on each (``rho < 0`` takes it off)."""
@@ -560,19 +605,41 @@ class TimeMultigridSolver:
             return blocks
         return self._blocks(HC, "HC", subtract_from=blocks)
 
-    def _hierarchy(self, Ad, Ao, Hd, Jd, jpattern, rho) -> TimeMultigridFactor:
-        """The V-cycle's levels from the fine blocks ``Ad`` (of M), ``Ao`` (upper), ``Hd`` (``Ad`` without the
-        penalty) and the Jacobian blocks ``Jd`` (None: no penalty on the coarse levels)."""
+    def _hierarchy(self, parts, Jd, jpattern, rho) -> TimeMultigridFactor:
+        """The V-cycle's levels from ``parts = [Ad, Ao, Hd]``: the fine blocks ``Ad`` (diagonal), ``Ao``
+        (upper) and ``Hd`` (``Ad`` without the penalty; None: ``Ad`` holds ``H_L``'s blocks and gets the
+        penalty ``rho J_k^T J_k`` added in place, where ``Jd`` is given), and the Jacobian blocks ``Jd`` (None: no
+        penalty on the coarse levels).
+
+        ``parts`` is handed over (emptied here): the first coarse level is read from the fine block data before
+        anything is factorised, so ``Hd`` and the full ``Ao`` are gone while the per-shape factors are made
+        (limb K = 16: 0.3 GB less at the peak)."""
+        Ad, Ao, Hd = parts
+        parts.clear()
         nb, nf, _ = self.layout
-        factors = [self._factor(0, k, Ad[k]) for k in range(nb)]  # raises: a principal submatrix of M
+        grids = time_grids(nb + 1)
+        first = None
+        if nb > 1:
+            first = _coarse_blocks(time_interpolation(grids[0], grids[1]), Ad if Hd is None else Hd, Ao,
+                                   self._pattern.transpose)
+        if Hd is None and Jd is not None:
+            for k in range(nb):  # loop over shapes (time), one block-sized penalty at a time
+                Ad[k] += rho * self._gram(Jd[k], jpattern)
+        Hd = None
         # The fine level keeps its diagonal blocks (views of the block data the level holds anyway): CG multiplies
         # by M through them, so M itself is not kept (finger K = 32: 19M entries, 0.23 GB).
-        levels, Ws, Ks = [_Level(self._pattern, Ad, Ao, factors, keep_diagonal=True)], [], [nb + 1]
+        fine = _Level(self._pattern, Ad, Ao, keep_diagonal=True)
+        Ao = None
+        fine.factors = [self._factor(0, k, Ad[k]) for k in range(nb)]  # raises: a principal submatrix of M
+        levels, Ws, Ks = [fine], [], [nb + 1]
         if nb > 1:
-            Ho, N = Ao, np.ones(nb)
-            for level, (Kl, Kc) in enumerate(zip(time_grids(nb + 1), time_grids(nb + 1)[1:])):
+            N = np.ones(nb)
+            for level, (Kl, Kc) in enumerate(zip(grids, grids[1:])):
                 W = time_interpolation(Kl, Kc)
-                Hd, Ho = _coarse_blocks(W, Hd, Ho, self._pattern.transpose)
+                if first is not None:
+                    (Hd, Ho), first = first, None
+                else:
+                    Hd, Ho = _coarse_blocks(W, Hd, Ho, self._pattern.transpose)
                 if Jd is not None:
                     w1 = W.sum(axis=1)
                     # Each coarse shape keeps m constraints: the hat-weighted average of its fine shapes' rows,
@@ -588,7 +655,8 @@ class TimeMultigridSolver:
                     # A_c is not a principal submatrix or Galerkin product of M: its failure proves nothing
                     # about M. Stop the hierarchy above it (symmetric GS alone below: still SPD).
                     break
-                levels.append(_Level(self._pattern, Acd, Ho, coarse, self.keep_blocks))
+                levels.append(_Level(self._pattern, Acd, Ho, self.keep_blocks))
+                levels[-1].factors = coarse
                 Ws.append(W)
                 Ks.append(Kc)
         self.levels_used = Ks
@@ -604,13 +672,35 @@ def _coarse_blocks(W, Hd, Ho, transpose):
     a combination of fine blocks (data on the shared pattern), never a whole-path sparse product.
 
     ``H_c[i, j] = sum_{k, l} W[k, i] W[l, j] H[k, l]`` over ``|k - l| <= 1``; on nested grids ``H_c`` is block
-    tridiagonal (``time_interpolation``)."""
-    HoT = Ho[:, transpose]  # H[k+1, k] on the pattern
-    Wd, Wn = W[:-1], W[1:]  # rows k and k + 1
-    Hcd = (W * W).T @ Hd + (Wd * Wn).T @ (Ho + HoT)
-    Hco = ((W[:, :-1] * W[:, 1:]).T @ Hd + (Wd[:, :-1] * Wn[:, 1:]).T @ Ho
-           + (Wn[:, :-1] * Wd[:, 1:]).T @ HoT)
+    tridiagonal (``time_interpolation``). Summed fine block by fine block (a fine node has at most two coarse
+    neighbours): the temporaries are one block's, not a copy of every coupling block and its transpose
+    (limb K = 16: 0.29 GB at the peak, when the previous Newton step's factors are still held)."""
+    nb, nc = W.shape
+    Hcd, Hco = np.zeros((nc, Hd.shape[1])), np.zeros((max(nc - 1, 0), Hd.shape[1]))
+    coarse = [np.flatnonzero(W[k]) for k in range(nb)]
+    for k in range(nb):  # loop over fine shapes (time): H[k, k]
+        for i in coarse[k]:
+            Hcd[i] += W[k, i] ** 2 * Hd[k]
+            if i + 1 < nc and W[k, i + 1]:
+                Hco[i] += W[k, i] * W[k, i + 1] * Hd[k]
+    for k in range(nb - 1):  # loop over fine couplings (time): H[k, k+1] = Ho[k] and H[k+1, k], its transpose
+        HoT = Ho[k, transpose]
+        for i in coarse[k]:
+            for j in coarse[k + 1]:
+                w = W[k, i] * W[k + 1, j]
+                if i == j:
+                    Hcd[i] += w * (Ho[k] + HoT)
+                elif j == i + 1:
+                    Hco[i] += w * Ho[k]
+                elif i == j + 1:
+                    Hco[j] += w * HoT
+                else:
+                    raise NRICError("time multigrid: the coarse grid is not nested (a coupling spans two coarse steps)")
     return Hcd, Hco
+
+
+def _same_array(a: np.ndarray, b: np.ndarray) -> bool:
+    return a is b or np.array_equal(a, b)
 
 
 def _sorted_unique(keys: np.ndarray) -> np.ndarray:

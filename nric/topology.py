@@ -75,6 +75,11 @@ class BoundedCache:
         with self._lock:
             return len(self._data)
 
+    def values(self) -> list:
+        """The entries now (a list: builds and drops by other threads do not change it)."""
+        with self._lock:
+            return list(self._data.values())
+
     def clear(self) -> None:
         with self._lock:
             self._data.clear()

@@ -94,6 +94,20 @@ def test_an_idle_pooled_solver_lets_a_large_factor_go_and_analyses_the_same_agai
     np.testing.assert_allclose(second.vertices, first.vertices, rtol=0, atol=1e-12)
 
 
+def test_release_idle_factors_keeps_the_orderings_and_gives_the_same_solve(sheet):
+    A, B, F = sheet
+    space = ShapeSpace(F)
+    first = space.interpolate(A, B, 4)
+    (pool,) = space._analyses._data.values()
+    assert all(spd._symbolic is not None for spd in pool._idle)  # a small factor stays pooled
+    space.release_idle_factors()  # what the multilevel start does before the full solve
+    assert [spd._symbolic for spd in pool._idle] == [None] * len(pool._idle)
+    assert pool.ordering is not None
+    second = space.interpolate(A, B, 4)
+    assert second.iterations == first.iterations
+    np.testing.assert_allclose(second.vertices, first.vertices, rtol=0, atol=1e-12)
+
+
 def test_pattern_cache_is_bounded(sheet):
     A, B, F = sheet
     space = ShapeSpace(F, cache_size=1)

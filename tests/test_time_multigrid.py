@@ -207,7 +207,10 @@ def test_factorize_parts_is_factorize_of_the_assembled_matrix(first_step):
     shift = 1e-3 * system.mean_abs_diagonal(H, HC)
     M = system.assemble(H, HC, rho, shift)
     whole = TimeMultigridSolver.for_problem(problem).factorize(M, J, rho)
-    parts = TimeMultigridSolver.for_problem(problem).factorize_parts(H, HC, J, rho, shift)
+    solver = TimeMultigridSolver.for_problem(problem)
+    parts = solver.factorize_parts(H, HC, J, rho, shift)
+    assert len(solver._block_maps["HC"][-1]) == 1  # block diagonal, every block alike: one block's map
+    assert len(solver._block_maps["H"][-1]) == 4
     r = np.random.default_rng(4).standard_normal(M.shape[0])
     assert np.allclose(parts.matvec(r), M @ r, rtol=1e-13, atol=1e-13 * float(np.abs(M @ r).max()))
     a, b = whole.precondition(r), parts.precondition(r)
@@ -346,3 +349,53 @@ def test_the_multigrid_kkt_step_is_the_exact_kkt_step(first_step):
         assert np.linalg.norm(stationarity) <= 3 * rtol * np.linalg.norm(g)
         assert np.linalg.norm(J @ dx + c) <= 10 * rtol * np.linalg.norm(c)
         assert np.linalg.norm(dx - dx_ref) <= rtol * np.linalg.norm(dx_ref)
+
+
+@pytest.mark.parametrize("closed", [False, True])
+def test_block_projector_is_the_whole_projector(first_step, closed):
+    """Per-shape J_k J_k^T factors (one at a time, the multigrid's projector) give the minimum-norm multipliers of
+    the whole J J^T + eps I: the same damping, the same least-squares and projected multipliers; on a closed
+    surface too, where six constraint combinations per shape are redundant and the damping decides."""
+    from nric import shapes
+    from nric.geodesic import start_path
+    from nric.optim.sqp import _BlockMultiplierProjector, _MultiplierProjector, _projector_for
+
+    if closed:
+        V, F = shapes.icosphere(2)
+        space = ShapeSpace(F, n_vertices=len(V))
+        zA, zB = to_nric(V, space.topo), to_nric(shapes.bend(V, 0.8), space.topo)
+        problem = space.path_problem(zA, zB, 5, bending_weight=1e-3)
+        x0 = problem.x_from_path(start_path(zA, zB, 5, "linear"))
+        _, J = problem.constraints(x0, 1)
+    else:
+        problem, _, J, _ = first_step
+    solver = TimeMultigridSolver.for_problem(problem)
+    block = _projector_for(solver, J)
+    assert isinstance(block, _BlockMultiplierProjector)
+    whole = _MultiplierProjector("auto")
+    block.update(J)
+    whole.update(J)
+    rng = np.random.default_rng(5)
+    lam, g, c = rng.standard_normal(J.shape[0]), rng.standard_normal(J.shape[1]), rng.standard_normal(J.shape[0])
+    for a, b in ((block.project(J, lam), whole.project(J, lam)), (block.least_squares(J, g), whole.least_squares(J, g)),
+                 (block.factor.solve(c), whole.factor.solve(c))):
+        assert np.linalg.norm(a - b) <= 1e-9 * np.linalg.norm(b)
+    assert type(_projector_for(solver.__class__(), J)) is _MultiplierProjector  # no layout: the whole J J^T
+
+
+def test_entries_beyond_the_band_or_the_pattern_are_refused(first_step):
+    """A matrix with a nonzero coupling of shapes two steps apart is not block tridiagonal: refused, not
+    dropped; an explicit zero there is fine. Its block map is made one block row at a time."""
+    problem, M, J, rho = first_step
+    solver = TimeMultigridSolver.for_problem(problem)
+    solver.factorize(M, J, rho)
+    nf = solver.layout[1]
+    far = sp.csr_matrix(([1.0, 1.0], ([0, 2 * nf], [2 * nf, 0])), shape=M.shape)
+    with pytest.raises(NRICError, match="not block tridiagonal"):
+        solver.factorize(M + far, J, rho)
+    zero = (M + far).tocsr()
+    zero.sort_indices()
+    for row, col in ((0, 2 * nf), (2 * nf, 0)):  # explicit zeros where the far entries were
+        zero.data[zero.indptr[row] + np.searchsorted(zero.indices[zero.indptr[row]:zero.indptr[row + 1]], col)] = 0
+    assert zero.nnz == M.nnz + 2
+    solver.factorize(zero, J, rho)

@@ -200,7 +200,7 @@ class _KKTNewton:
         else:
             c, J = np.zeros(0), sp.csr_matrix((0, len(x)))
         self.c, self.J = c, J
-        self.projector = _MultiplierProjector(self.spd.backend) if m else None
+        self.projector = _projector_for(self.spd, J) if m else None
         if m:
             self.projector.update(J)
 
@@ -324,6 +324,9 @@ class _KKTNewton:
                 self.stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
             return True
         x_new, alpha = accepted
+        # This step's constraint Hessian and factor are done with: gone before the new point's derivatives are
+        # made (the time multigrid's fine blocks and HC: 0.3 GB of the 5186-vertex limb's K = 16 peak).
+        del HC, factor
         state = _evaluate(self.problem, x_new, m, self.stats, self.projector)
         if self.watch is not None:
             judged = self.judge_watchdog(it, state, alpha)
@@ -1047,3 +1050,71 @@ class _MultiplierProjector:
     def project(self, J, lam):
         """The minimum-norm multipliers with the same ``J^T lam``."""
         return self.factor.solve(J @ (J.T @ lam))
+
+
+
+def _projector_for(spd, J):
+    """The multiplier projector for the solver ``spd``: per shape (:class:`_BlockMultiplierProjector`) with
+    an iterative solver in time (its block layout, and ``J`` block diagonal), else the whole ``J J^T``."""
+    layout = getattr(spd, "layout", None)
+    if layout is not None and getattr(spd, "wants_constraints", False):
+        nb, nf, mb = layout
+        if J.shape == (nb * mb, nb * nf):
+            return _BlockMultiplierProjector(spd.backend, nb, nf, mb)
+    return _MultiplierProjector(spd.backend)
+
+
+class _BlockMultiplierProjector(_MultiplierProjector):
+    """:class:`_MultiplierProjector` for a ``J`` that is block diagonal (a path problem's: shape ``k``'s
+    constraints involve shape ``k`` only), with the same damping (of the whole ``J J^T``'s mean diagonal).
+
+    ``J J^T`` is block diagonal too: each solve factorises its blocks one after the other into one factor (all
+    blocks share one pattern: one ordering and symbolic analysis), each block's solve right after its
+    factorisation. So one shape's factor exists at a time, where the whole one would stay through the Newton
+    step's own factorisations (5186-vertex limb K = 16: 0.47 GB, as much as 9 of the iterative solver's
+    per-shape factors); the price is a factorisation of the blocks per solve instead of one per Jacobian (two
+    solves per Newton step: the anchor and the merit penalty), measured at 0.7 s a pass on finger K = 32 against
+    18 s a Newton step. Used with :class:`nric.time_multigrid.TimeMultigridSolver`, which serves the scales where
+    that matters; the direct path keeps the whole factor (its results unchanged to the last bit).
+    """
+
+    def __init__(self, backend, n_blocks, block_columns, block_rows):
+        super().__init__(backend)
+        self.nb, self.nf, self.mb = int(n_blocks), int(block_columns), int(block_rows)
+        self.blocks = None
+        self.damping = 0.0
+
+    def update(self, J):
+        J = sp.csr_matrix(J)
+        nb, nf, mb = self.nb, self.nf, self.mb
+        blocks = []
+        for k in range(nb):  # loop over shapes (time): views of J's rows, columns shifted to the block
+            a, b = J.indptr[k * mb], J.indptr[(k + 1) * mb]
+            indices = J.indices[a:b] - k * nf
+            if len(indices) and (indices.min() < 0 or indices.max() >= nf):
+                raise NRICInternalError("kkt_newton: the constraint Jacobian of a path problem is not block diagonal")
+            blocks.append(sp.csr_matrix((J.data[a:b], indices, J.indptr[k * mb:(k + 1) * mb + 1] - a),
+                                        shape=(mb, nf)))
+        if mb >= _PROJECTOR_ORDERING_ROWS and self.spd.ordering is None:
+            self.spd.ordering = nested_dissection_order((blocks[0] @ blocks[0].T).tocsr())  # one block's pattern
+        # diag(J J^T) holds the rows' sums of squares: its mean is that of the whole matrix, as in the parent
+        d = max(float(np.square(J.data).sum()) / max(J.shape[0], 1), 1e-300)
+        self.blocks, self.damping = blocks, _MULTIPLIER_DAMPING * d
+        self.factor = self
+
+    def solve(self, b):
+        """``(J J^T + eps I)^-1 b``, block by block."""
+        b = np.asarray(b, np.float64).reshape(self.nb, self.mb)
+        out = np.empty_like(b)
+        eye = sp.identity(self.mb, format="csr")
+        for k, Jk in enumerate(self.blocks):  # loop over shapes (time), one factor at a time
+            G = (Jk @ Jk.T).tocsr()
+            try:
+                factor = self.spd.factorize(G + self.damping * eye)
+            except NotPositiveDefiniteError as exc:
+                if not np.all(np.isfinite(G.data)):
+                    raise
+                raise NRICInternalError(f"kkt_newton: the damped J J^T of a finite constraint Jacobian is not "
+                                        f"positive definite ({exc})") from exc
+            out[k] = factor.solve(b[k])
+        return out.reshape(-1)
