@@ -403,7 +403,10 @@ class PatternFactors:
             cols = self.indices.astype(np.int64)
             lower = np.flatnonzero(rows >= cols)
             self._lower = lower[np.argsort(cols[lower] * n + rows[lower], kind="stable")]  # csc order
-            self._lower_rows, self._lower_cols = rows[self._lower], cols[self._lower]
+            # int32 where it fits (kept as long as the hierarchy: 40962 vertices, 60 MB less); cvxopt takes int64
+            index = np.int32 if max(len(self.indices), n) < 2**31 else np.int64
+            self._lower_rows, self._lower_cols = rows[self._lower].astype(index), cols[self._lower].astype(index)
+            self._lower = self._lower.astype(index)
 
     def _matrix(self, data) -> sp.csr_matrix:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
@@ -424,7 +427,8 @@ class PatternFactors:
 
         with _cvxopt_defaults(cholmod):  # the lock also keeps the shared matrix's values with this call
             if self._S is None:
-                self._S = cvxopt.spmatrix(data[self._lower], self._lower_rows, self._lower_cols, (self.n, self.n))
+                self._S = cvxopt.spmatrix(data[self._lower], self._lower_rows.astype(np.int64),
+                                          self._lower_cols.astype(np.int64), (self.n, self.n))
             else:
                 self._S.V = cvxopt.matrix(data[self._lower])
             F = self._factors.get(position)
@@ -451,7 +455,8 @@ class PatternFactors:
 
         values = np.ones(len(self._lower)) if data is None else np.asarray(data, np.float64)[self._lower]
         with _cvxopt_defaults(cholmod):
-            S = cvxopt.spmatrix(values, self._lower_rows, self._lower_cols, (self.n, self.n))
+            S = cvxopt.spmatrix(values, self._lower_rows.astype(np.int64), self._lower_cols.astype(np.int64),
+                                (self.n, self.n))
             if self.ordering is not None and len(self.ordering) == self.n:
                 F = cholmod.symbolic(S, p=cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i"))
             else:
@@ -495,6 +500,19 @@ def cholmod_factor_entries(F, n: int) -> int | None:
     except (AttributeError, TypeError, ValueError, OSError):
         return None
     return entries if n <= entries <= n * (n + 1) // 2 else None
+
+
+def csr_view(data, indices, indptr, shape) -> sp.csr_matrix:
+    """A csr matrix on these arrays as they are (canonical: sorted, no duplicates; not checked).
+
+    scipy's constructor copies an array that is a view of one more than twice its size (``_prune_array``): the
+    rows of one block of path data, say. A view must stay a view where the block data exists anyway (the time
+    multigrid's fine blocks: 0.23 GB of copies on 40962 vertices)."""
+    A = sp.csr_matrix(tuple(shape), dtype=np.asarray(data).dtype)
+    A.data, A.indices, A.indptr = data, indices, indptr
+    A.has_sorted_indices = True
+    A.has_canonical_format = True
+    return A
 
 
 def _with_structure(A: sp.csc_matrix, lower) -> sp.csc_matrix:

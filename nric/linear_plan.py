@@ -19,7 +19,8 @@ against multigrid, one thread, fresh processes): finger K = 4 6.5 / 9.1, K = 8 2
 whole-path factor the direct solver stays (the 121-vertex plate at K = 14: 1.1 s).
 
 The other memory of a solve (the Hessian, constraint and Jacobian values, the KKT matrix and the temporaries of
-its sums) is ``BYTES_PER_ENTRY`` per stored entry of the Hessian, constraint Hessian and Jacobian structures,
+its sums) is ``BYTES_PER_ENTRY`` (the multigrid: ``MULTIGRID_BYTES_PER_ENTRY``, see there) per stored entry of the
+Hessian, constraint Hessian and Jacobian structures,
 measured as the peak resident memory of whole solves beyond the factors: 80-92 bytes on the finger at K = 4 and
 8 and on plate4SD at K = 14 (predicted against measured peaks, direct: 0.84 / 0.77 GB, 1.85 / 1.68 GB,
 1.90 / 1.80 GB; multigrid, finger K = 8: 1.36 / 1.27 GB). The whole-path model gave 79.1M and 95.8M factor
@@ -46,6 +47,10 @@ DIRECT_SMALL_BYTES = 0.25e9  # ... and more than this (small factors: the direct
 DIRECT_TO_MULTIGRID_RATIO_LARGE = 2.0
 DIRECT_LARGE_BYTES = 0.5e9
 BYTES_PER_ENTRY = 95.0  # the rest of a solve, per entry of the H, HC, J structures (see the docstring)
+# The same for the multigrid, which forms no whole-path matrix and holds its block data only while needed. Measured
+# rest (peak less the process at the plan, the factors and the block arrays) per entry: the 5186-vertex limb K = 4
+# 32, K = 16 19; finger K = 32 15; the 40962-vertex surface K = 4 44 (its peak 5.96 GB, predicted 6.02).
+MULTIGRID_BYTES_PER_ENTRY = 45.0
 MULTIGRID_BLOCK_ARRAYS = 2  # float64 arrays of one block pattern per inner shape beyond the rest (coarse levels)
 FACTOR_OVERHEAD = 1.1  # CHOLMOD's integer structure and workspace beyond the factor's values
 _MODEL_FILL_PER_ENTRY = 3.3  # one shape's factor entries per entry of its pattern, where CHOLMOD cannot be read
@@ -92,7 +97,8 @@ def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memor
     nb = len(problem.free_shapes)
     H, HC, J = problem.structure_matrices() if structures is None else structures
     entries = structure_entries(H, HC, J)
-    base = process_memory_bytes() + BYTES_PER_ENTRY * entries
+    now = process_memory_bytes()
+    base = now + BYTES_PER_ENTRY * entries
     if nb < 1:
         return LinearSolverPlan("direct", "no inner shapes", budget)
     mg = TimeMultigridSolver.for_problem(problem, backend).analyse_problem(problem, H, HC, J)
@@ -102,7 +108,8 @@ def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memor
     if e_block is None:
         e_block = int(_MODEL_FILL_PER_ENTRY * block_pattern)
     n_blocks = sum(K - 1 for K in time_grids(nb + 1))  # the factors of every level of the V-cycle
-    mg_peak = base + 8 * FACTOR_OVERHEAD * e_block * n_blocks + 8 * MULTIGRID_BLOCK_ARRAYS * block_pattern * nb
+    mg_peak = (now + MULTIGRID_BYTES_PER_ENTRY * entries + 8 * FACTOR_OVERHEAD * e_block * n_blocks
+               + 8 * MULTIGRID_BLOCK_ARRAYS * block_pattern * nb)
     c, a = WHOLE_PATH_FILL
     e_direct = c * e_block * max(nb, 1) ** a
     direct_factor = 8 * FACTOR_OVERHEAD * e_direct
@@ -121,7 +128,9 @@ def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memor
                    "; linear_solver='multigrid' (or 'auto') fits") + " (the budget: max_memory, --max-memory)")
         plan.choice, plan.reason = requested, f"asked for; {needs}"
         return plan
-    ratio = e_direct / (e_block * n_blocks)
+    # Against the fine factors and at least one coarse one: the count the thresholds were measured with (paths of
+    # K <= 4 have no coarse level since, nric.time_multigrid.NO_COARSE_LEVEL_UP_TO; their choice is as before).
+    ratio = e_direct / (e_block * max(n_blocks, nb + 1))
     if not fits["direct"] and not fits["multigrid"]:
         raise MemoryBudgetError(f"no linear solver fits the memory budget: {needs} (the budget: max_memory, --max-memory; "
                                 "fewer steps or a smaller mesh need less)")

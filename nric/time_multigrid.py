@@ -6,7 +6,8 @@ block tridiagonal in time and ``J`` block diagonal. The whole-path Cholesky fact
 (finger: 0.5 GB at K = 8, 2 GB at K = 16, about 7 GB at K = 32). :class:`TimeMultigridSolver` replaces it by
 per-shape factors: ``solve(b)`` runs preconditioned CG on ``M``, with a symmetric V(1,1) cycle in time
 
-* levels ``K -> ceil(K/4) -> ... -> 2`` on nested time grids (:data:`COARSENING`; the coarse nodes are fine nodes
+* levels ``K -> ceil(K/4) -> ... -> 2`` on nested time grids (:data:`COARSENING`; none for ``K <= 4``, see
+  :data:`NO_COARSE_LEVEL_UP_TO`; the coarse nodes are fine nodes
   ``round(j K / Kc)``, so every level stays block tridiagonal with blocks of the per-shape pattern);
 * smoother: a forward block Gauss-Seidel sweep before the coarse correction, a backward one after (exact
   solves with the diagonal blocks, which carry ``rho J_k^T J_k`` exactly);
@@ -42,11 +43,12 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import NRICError
-from .linalg import NotPositiveDefiniteError, PatternFactors, SPDSolver, nested_dissection_order
+from .linalg import NotPositiveDefiniteError, PatternFactors, SPDSolver, csr_view, nested_dissection_order
 from .memory import release_free_heap
 
 __all__ = ["TimeMultigridSolver", "TimeMultigridFactor", "time_grids", "time_interpolation", "pcg"]
 
+_SCATTER_CHUNK = 1 << 22  # entries of a matrix scattered into block data at a time (32 MB of values)
 _FULL_ORDERING_SIZE = 20000  # as nric.optim.sqp: METIS on every unknown from this block size on, else on groups
 
 
@@ -61,11 +63,20 @@ _FULL_ORDERING_SIZE = 20000  # as nric.optim.sqp: METIS on every unknown from th
 COARSENING = 4
 
 
+# Paths of at most this many steps get no coarse level: its single shape costs a factor as large as a fine one
+# (a quarter of the factor memory at K = 4: 0.64 GB on 40962 vertices) and a factorisation per Newton step, for a
+# fifth fewer PCG iterations. Measured on the 5186-vertex limb K = 4, with / without: 18.4 / 18.2 s, PCG 76 / 98,
+# 1.06 / 0.96 GB, energies equal to 1.5e-13.
+NO_COARSE_LEVEL_UP_TO = 4
+
+
 def time_grids(K: int, coarsening: int | None = None) -> list[int]:
     """The segments of every level of the V-cycle in time: ``[K, ceil(K/c), ..., 2]`` with ``c`` the
-    ``coarsening`` (default :data:`COARSENING`; ``[K]`` for ``K <= 2``)."""
+    ``coarsening`` (default :data:`COARSENING`; ``[K]`` for ``K <=`` :data:`NO_COARSE_LEVEL_UP_TO`)."""
     c = COARSENING if coarsening is None else int(coarsening)
     grids = [int(K)]
+    if K <= NO_COARSE_LEVEL_UP_TO:
+        return grids
     while grids[-1] > 2:
         grids.append(max(2, -(-grids[-1] // c)))
     return grids
@@ -110,7 +121,7 @@ class _Pattern:
         slot = np.searchsorted(keys, cols * n + rows)
         if not np.array_equal(keys[np.minimum(slot, self.nnz - 1)], cols * n + rows):
             raise ValueError("_Pattern: the block pattern must be symmetric")
-        self.transpose = slot  # data[transpose] holds the transposed block
+        self.transpose = slot.astype(index)  # data[transpose] holds the transposed block
         self._diagonal_slots = None
 
     @property
@@ -128,7 +139,8 @@ class _Pattern:
         return slot
 
     def csr(self, data: np.ndarray) -> sp.csr_matrix:
-        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+        """The block of ``data`` (a view where ``data`` is one: a row of the block data, see csr_view)."""
+        return csr_view(data, self.indices, self.indptr, (self.n, self.n))
 
     def compact_csr(self, data: np.ndarray) -> sp.csr_matrix:
         """The block of ``data`` without its zeros, in arrays of its own (a product with it gives the same bits
@@ -328,7 +340,8 @@ class TimeMultigridSolver:
         self._pattern = None
         self._factors = None  # PatternFactors: (level, block) -> factor, one structure and ordering for all
         self._block_maps = {}  # per matrix name: where the entries of its last structure go (see _blocks)
-        self._gram_slots = None  # where the entries of a block's J_k^T J_k go (see _gram)
+        self._gram_slots = None  # where the entries of a block's J_k^T J_k go (see _add_gram)
+        self._jacobian_csr = None  # the CSR structure of a Jacobian block (see _add_gram)
         self.keep_blocks = False  # keep the coarse levels' diagonal blocks as matrices too (tests; more memory)
         self._jacobian_map = None  # the same for J (see _jacobian_blocks)
 
@@ -425,14 +438,16 @@ class TimeMultigridSolver:
                     Ad[k, slots] = values[k]
             return Ad, Ao
         diagonal_entry, diagonal_slot, upper_entry, upper_slot = target
-        if subtract_from is not None:
-            Ad, Ao = subtract_from
-            Ad.reshape(-1)[diagonal_slot] -= M.data[diagonal_entry]  # the positions of one matrix are distinct
-            Ao.reshape(-1)[upper_slot] -= M.data[upper_entry]
-            return Ad, Ao
-        Ad, Ao = np.zeros((nb, nnz)), np.zeros((max(nb - 1, 0), nnz))
-        Ad.reshape(-1)[diagonal_slot] = M.data[diagonal_entry]
-        Ao.reshape(-1)[upper_slot] = M.data[upper_entry]
+        subtract = subtract_from is not None
+        Ad, Ao = subtract_from if subtract else (np.zeros((nb, nnz)), np.zeros((max(nb - 1, 0), nnz)))
+        for out, entry, slot in ((Ad.reshape(-1), diagonal_entry, diagonal_slot), (Ao.reshape(-1), upper_entry,
+                                                                                   upper_slot)):
+            for a in range(0, len(entry), _SCATTER_CHUNK):  # chunks: a chunk's temporaries, not the matrix's
+                values = M.data[entry[a:a + _SCATTER_CHUNK]]
+                if subtract:
+                    out[slot[a:a + _SCATTER_CHUNK]] -= values  # the positions of one matrix are distinct
+                else:
+                    out[slot[a:a + _SCATTER_CHUNK]] = values
         return Ad, Ao
 
     def _block_map(self, M):
@@ -496,14 +511,23 @@ class TimeMultigridSolver:
         Jd.reshape(-1)[flat] = J.data if keep is None else J.data[keep]
         return Jd, pattern
 
-    def _gram(self, jdata, jpattern):
-        """``J_c^T J_c`` of one block given by its data on the Jacobian block pattern, as data on the block
-        pattern."""
+    def _add_gram(self, target, scale, jdata, jpattern):
+        """``target += scale * J_c^T J_c`` in place, ``target`` data on the block pattern, ``J_c`` one block given
+        by its data on the Jacobian block pattern. No block-sized temporaries beyond the product itself (40962
+        vertices: 0.35 GB a call as a zero-filled block and its scaled copy, with every factor of the step held)."""
         _, nf, mb = self.layout
-        rows, cols = jpattern
-        Jc = sp.csr_matrix((jdata, (rows, cols)), shape=(mb, nf))
-        G = (Jc.T @ Jc).tocsr()
-        G.sort_indices()
+        structure = self._jacobian_csr
+        if structure is None or structure[0] is not jpattern:
+            rows, cols = jpattern  # np.unique's keys row * nf + col: sorted, so already in CSR order
+            index = np.int32 if nf < 2**31 else np.int64
+            structure = (jpattern, np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=mb))]).astype(index),
+                         cols.astype(index))
+            self._jacobian_csr = structure
+        Jc = sp.csr_matrix((jdata, structure[2], structure[1]), shape=(mb, nf))
+        G = Jc.T @ Jc  # csc; J^T J is symmetric, so its arrays read as csr give the same matrix
+        G = sp.csr_matrix((G.data, G.indices, G.indptr), shape=(nf, nf))
+        if not G.has_sorted_indices:
+            G.sort_indices()
         # Every block's product has the same structure but where a value cancels exactly (scipy drops those):
         # the positions are looked up once per structure (plate4SD K = 14: 0.8 s of searches in 16 s otherwise).
         cached = self._gram_slots
@@ -515,9 +539,10 @@ class TimeMultigridSolver:
             if slot is None:
                 raise NRICError("TimeMultigridSolver: a coarse penalty falls outside the block pattern")
             self._gram_slots = (self._pattern, G.indptr.copy(), G.indices.copy(), slot)
-        out = np.zeros(self._pattern.nnz)
-        out[slot] = G.data
-        return out
+        G.data *= scale
+        for a in range(0, len(slot), _SCATTER_CHUNK):  # chunks: no block-sized gather of target
+            target[slot[a:a + _SCATTER_CHUNK]] += G.data[a:a + _SCATTER_CHUNK]
+        return target
 
     # ------------------------------------------------------------------ factorisation
     def factorize(self, M, J=None, rho: float = 0.0) -> TimeMultigridFactor:
@@ -595,7 +620,7 @@ class TimeMultigridSolver:
         """A copy of the diagonal ``blocks`` plus ``rho J_k^T J_k`` on each (``rho < 0`` takes it off)."""
         out = blocks.copy()
         for k in range(len(out)):  # loop over shapes (time), one block-sized penalty at a time
-            out[k] += rho * self._gram(Jd[k], jpattern)
+            self._add_gram(out[k], rho, Jd[k], jpattern)
         return out
 
     def _part_blocks(self, H, HC):
@@ -619,12 +644,12 @@ class TimeMultigridSolver:
         nb, nf, _ = self.layout
         grids = time_grids(nb + 1)
         first = None
-        if nb > 1:
+        if len(grids) > 1:
             first = _coarse_blocks(time_interpolation(grids[0], grids[1]), Ad if Hd is None else Hd, Ao,
                                    self._pattern.transpose)
         if Hd is None and Jd is not None:
             for k in range(nb):  # loop over shapes (time), one block-sized penalty at a time
-                Ad[k] += rho * self._gram(Jd[k], jpattern)
+                self._add_gram(Ad[k], rho, Jd[k], jpattern)
         Hd = None
         # The fine level keeps its diagonal blocks (views of the block data the level holds anyway): CG multiplies
         # by M through them, so M itself is not kept (finger K = 32: 19M entries, 0.23 GB).
@@ -646,7 +671,9 @@ class TimeMultigridSolver:
                     # weighted by the fine nodes' lumped multiplier mass.
                     Jd = (W * w1[:, None]).T @ Jd
                     N = W.T @ (N * w1)
-                    Acd = Hd + rho * np.stack([self._gram(Jd[j], jpattern) / N[j] for j in range(Kc - 1)])
+                    Acd = Hd.copy()
+                    for j in range(Kc - 1):  # loop over coarse shapes (time)
+                        self._add_gram(Acd[j], rho / N[j], Jd[j], jpattern)
                 else:
                     Acd = Hd
                 try:

@@ -72,8 +72,8 @@ def test_time_interpolation_nested_hats(K):
 
 
 def test_default_time_grids_coarsen_by_four():
-    assert [time_grids(K) for K in (2, 3, 5, 8, 14, 16, 32)] == [[2], [3, 2], [5, 2], [8, 2], [14, 4, 2], [16, 4, 2],
-                                                               [32, 8, 2]]
+    assert [time_grids(K) for K in (2, 3, 4, 5, 8, 14, 16, 32)] == [[2], [3], [4], [5, 2], [8, 2], [14, 4, 2],
+                                                                  [16, 4, 2], [32, 8, 2]]
     assert time_grids(8, coarsening=2) == [8, 4, 2]
 
 
@@ -381,6 +381,16 @@ def test_block_projector_is_the_whole_projector(first_step, closed):
                  (block.factor.solve(c), whole.factor.solve(c))):
         assert np.linalg.norm(a - b) <= 1e-9 * np.linalg.norm(b)
     assert type(_projector_for(solver.__class__(), J)) is _MultiplierProjector  # no layout: the whole J J^T
+    import nric.optim.sqp as sqp
+
+    kept = block.spd._symbolic
+    assert kept is not None  # a small block factor stays for the next solve
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(sqp, "_PROJECTOR_KEPT_BYTES", 0)  # every block factor counts as large
+        again = block.project(J, lam)
+        assert block.spd._symbolic is None  # let go after the solve ...
+        np.testing.assert_array_equal(block.project(J, lam), again)  # ... and analysed alike for the next
+    assert np.linalg.norm(again - whole.project(J, lam)) <= 1e-9 * np.linalg.norm(again)
 
 
 def test_entries_beyond_the_band_or_the_pattern_are_refused(first_step):

@@ -36,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ConvergenceWarning, NRICError, NRICInternalError
-from ..linalg import NotPositiveDefiniteError, SPDSolver, nested_dissection_order
+from ..linalg import NotPositiveDefiniteError, SPDSolver, csr_view, nested_dissection_order
 from .newton import _VALUE_NOISE
 from .problem import NUMERICAL_ERRORS, SolverResult, SolverStats
 
@@ -51,6 +51,9 @@ _MULTIPLIER_DAMPING = 1e-4  # relative to the mean diagonal of J J^T, see _Multi
 # closed surfaces of 10242 / 5186 vertices at K = 4 / 8 (92k / 109k rows): 24 / 18 % fewer factor entries (38.5M
 # -> 29.3M), each factorisation 1.57 -> 1.27 s, for 0.85 s of METIS once; the finger (open) gains nothing.
 _PROJECTOR_ORDERING_ROWS = 50000
+# A per-shape J_k J_k^T factor above this many bytes is let go after each solve of the block projector (the next
+# solve analyses again, with the same ordering): not held through the Newton step's own factorisations.
+_PROJECTOR_KEPT_BYTES = 0.1e9
 _ROUNDING = 16 * np.finfo(np.float64).eps  # relative size of a predicted change that rounding can hide
 
 
@@ -1086,6 +1089,9 @@ class _BlockMultiplierProjector(_MultiplierProjector):
 
     def update(self, J):
         J = sp.csr_matrix(J)
+        if not J.has_canonical_format:  # the blocks are views of J's arrays, marked canonical (csr_view)
+            J = J.copy()
+            J.sum_duplicates()
         nb, nf, mb = self.nb, self.nf, self.mb
         blocks = []
         for k in range(nb):  # loop over shapes (time): views of J's rows, columns shifted to the block
@@ -1093,8 +1099,7 @@ class _BlockMultiplierProjector(_MultiplierProjector):
             indices = J.indices[a:b] - k * nf
             if len(indices) and (indices.min() < 0 or indices.max() >= nf):
                 raise NRICInternalError("kkt_newton: the constraint Jacobian of a path problem is not block diagonal")
-            blocks.append(sp.csr_matrix((J.data[a:b], indices, J.indptr[k * mb:(k + 1) * mb + 1] - a),
-                                        shape=(mb, nf)))
+            blocks.append(csr_view(J.data[a:b], indices, J.indptr[k * mb:(k + 1) * mb + 1] - a, (mb, nf)))
         if mb >= _PROJECTOR_ORDERING_ROWS and self.spd.ordering is None:
             self.spd.ordering = nested_dissection_order((blocks[0] @ blocks[0].T).tocsr())  # one block's pattern
         # diag(J J^T) holds the rows' sums of squares: its mean is that of the whole matrix, as in the parent
@@ -1117,4 +1122,6 @@ class _BlockMultiplierProjector(_MultiplierProjector):
                 raise NRICInternalError(f"kkt_newton: the damped J J^T of a finite constraint Jacobian is not "
                                         f"positive definite ({exc})") from exc
             out[k] = factor.solve(b[k])
+        if self.spd.factor_bytes() > _PROJECTOR_KEPT_BYTES:
+            self.spd.release()  # not needed until the next solve, which analyses again (same ordering)
         return out.reshape(-1)
