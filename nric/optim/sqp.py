@@ -1035,16 +1035,7 @@ class _MultiplierProjector:
         if n >= _PROJECTOR_ORDERING_ROWS and (self.spd.ordering is None or len(self.spd.ordering) != n):
             self.spd.ordering = nested_dissection_order(JJt)  # once per size: the pattern is the solve's
         d = max(float(JJt.diagonal().mean()), 1e-300)
-        try:
-            self.factor = self.spd.factorize(JJt + _MULTIPLIER_DAMPING * d * sp.identity(JJt.shape[0], format="csr"))
-        except NotPositiveDefiniteError as exc:
-            # J is finite here (checked at the start point and in _evaluate), and the damping makes J J^T + eps I
-            # positive definite. Never keep the factor of an earlier Jacobian: J J^T overflowing is a numerical
-            # failure (it ends the solve at its best iterate), any other failure a broken invariant.
-            if not np.all(np.isfinite(JJt.data)):
-                raise
-            raise NRICInternalError(f"kkt_newton: the damped J J^T of a finite constraint Jacobian is not positive "
-                                    f"definite ({exc})") from exc
+        self.factor = _factorize_damped(self.spd, JJt, _MULTIPLIER_DAMPING * d)
 
     def least_squares(self, J, g):
         """``argmin |J^T lam - g|`` of minimum norm."""
@@ -1054,6 +1045,20 @@ class _MultiplierProjector:
         """The minimum-norm multipliers with the same ``J^T lam``."""
         return self.factor.solve(J @ (J.T @ lam))
 
+
+
+def _factorize_damped(spd, JJt, eps):
+    """The factor of ``J J^T + eps I`` (``JJt`` csr)."""
+    try:
+        return spd.factorize(JJt + eps * sp.identity(JJt.shape[0], format="csr"))
+    except NotPositiveDefiniteError as exc:
+        # J is finite here (checked at the start point and in _evaluate), and the damping makes J J^T + eps I
+        # positive definite. Never keep the factor of an earlier Jacobian: J J^T overflowing is a numerical
+        # failure (it ends the solve at its best iterate), any other failure a broken invariant.
+        if not np.all(np.isfinite(JJt.data)):
+            raise
+        raise NRICInternalError(f"kkt_newton: the damped J J^T of a finite constraint Jacobian is not positive "
+                                f"definite ({exc})") from exc
 
 
 def _projector_for(spd, J):
@@ -1111,17 +1116,8 @@ class _BlockMultiplierProjector(_MultiplierProjector):
         """``(J J^T + eps I)^-1 b``, block by block."""
         b = np.asarray(b, np.float64).reshape(self.nb, self.mb)
         out = np.empty_like(b)
-        eye = sp.identity(self.mb, format="csr")
         for k, Jk in enumerate(self.blocks):  # loop over shapes (time), one factor at a time
-            G = (Jk @ Jk.T).tocsr()
-            try:
-                factor = self.spd.factorize(G + self.damping * eye)
-            except NotPositiveDefiniteError as exc:
-                if not np.all(np.isfinite(G.data)):
-                    raise
-                raise NRICInternalError(f"kkt_newton: the damped J J^T of a finite constraint Jacobian is not "
-                                        f"positive definite ({exc})") from exc
-            out[k] = factor.solve(b[k])
+            out[k] = _factorize_damped(self.spd, (Jk @ Jk.T).tocsr(), self.damping).solve(b[k])
         if self.spd.factor_bytes() > _PROJECTOR_KEPT_BYTES:
             self.spd.release()  # not needed until the next solve, which analyses again (same ordering)
         return out.reshape(-1)
