@@ -445,6 +445,25 @@ class PatternFactors:
                 raise NotPositiveDefiniteError(f"CHOLMOD: not positive definite (column {exc})") from None
         return _CvxoptFactor(F)
 
+    def analyse(self, position, data) -> None:
+        """The symbolic analysis at ``position`` without a numeric factorisation (cvxopt; nothing otherwise):
+        made once here, it serves a forked process that factorises there (:mod:`nric.time_multigrid`), and this
+        process holds no numeric factor for it."""
+        if self.backend != "cvxopt" or position in self._factors:
+            return
+        import cvxopt
+        from cvxopt import cholmod
+
+        data = np.asarray(data, np.float64)
+        with _cvxopt_defaults(cholmod):
+            S = cvxopt.spmatrix(data[self._lower], self._lower_rows.astype(np.int64),
+                                self._lower_cols.astype(np.int64), (self.n, self.n))
+            if self.ordering is not None and len(self.ordering) == self.n:
+                p = cvxopt.matrix(self.ordering.astype(np.int32).tolist(), tc="i")
+                self._factors[position] = cholmod.symbolic(S, p=p)
+            else:
+                self._factors[position] = cholmod.symbolic(S)
+
     def factor_entries(self, data=None) -> int | None:
         """Entries (float64 values) of one factor of this pattern as CHOLMOD's symbolic analysis sizes it
         (cvxopt only; None where it cannot be read). Analyses a throw-away copy: no factor is made."""

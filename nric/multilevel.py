@@ -33,14 +33,22 @@ def time_levels(n_steps: int, coarsest: int = COARSEST) -> list[int]:
     return levels
 
 
-def multilevel_start(solve, zA, zB, n_steps: int, coarsest: int = COARSEST):
+def _serial(solve, tasks):
+    return [solve(*t) for t in tasks]
+
+
+def multilevel_start(solve, zA, zB, n_steps: int, coarsest: int = COARSEST, map_midpoints=_serial):
     """``(Z, lam, info)``: the start path ``(n_steps + 1, 2E)``, its multipliers (the full problem's layout:
     ``n_steps - 1`` blocks of one shape's constraints; None where a solve reported none) and a summary.
 
     ``solve(z_start, z_end, K)`` returns ``(Z, result)``: the NRIC path of ``K`` steps between two NRIC vectors
     (solved from the linear blend, the caller's energy, region and solver) and the solver's result. A coarse or
     midpoint solve that does not converge still gives its best iterate (the full solve decides; the summary counts
-    them); a path that is not finite falls back to the linear blend between its ends."""
+    them); a path that is not finite falls back to the linear blend between its ends.
+
+    ``map_midpoints(solve, tasks)`` returns ``[solve(*t) for t in tasks]`` for the midpoints of one level (they
+    are independent: the caller may run them in parallel, :func:`nric.parallel.map_forked`); the results only
+    need the solver result's ``lam``, ``success`` and ``stats.n_iterations``."""
     t0 = time.perf_counter()
     levels = time_levels(n_steps, coarsest)
     if len(levels) == 1:
@@ -62,8 +70,8 @@ def multilevel_start(solve, zA, zB, n_steps: int, coarsest: int = COARSEST):
             # to leading order: its neighbours half as far away divide it by 4, twice the factor K multiplies it
             # by 2, so its multipliers halve (measured on the plate: 1.95-1.99 between the two).
             fine_lam[1::2] = lam / 2
-        for j in range(len(Z) - 1):  # loop over coarse segments (path steps)
-            mid, r = solve(Z[j], Z[j + 1], 2)
+        solved = map_midpoints(solve, [(Z[j], Z[j + 1], 2) for j in range(len(Z) - 1)])
+        for j, (mid, r) in enumerate(solved):  # loop over coarse segments (path steps)
             mid = _finite_or_blend(mid, Z[j], Z[j + 1], info)
             fine[2 * j + 1] = mid[1]
             mid_lam = _multipliers(r, 1)

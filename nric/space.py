@@ -22,6 +22,7 @@ import contextlib
 import hashlib
 import threading
 import time
+from types import SimpleNamespace
 import warnings
 
 import numpy as np
@@ -583,7 +584,8 @@ class _Job:
                         "pcg_iterations": int(self.sres.stats.n_krylov_iterations),
                         "pcg_unconverged_solves": int(spd.n_unconverged),
                         "block_factorizations": int(spd.n_block_factorizations),
-                        "time_levels": [int(k) for k in (spd.levels_used or [])]}
+                        "time_levels": [int(k) for k in (spd.levels_used or [])],
+                        "processes": int(spd.workers_used)}
                 self.iters, self.nfac = self.sres.stats.n_iterations, self.sres.stats.n_factorizations
         Z = problem.path(x).numpy()
         self.t_opt = time.perf_counter()
@@ -603,6 +605,7 @@ class _Job:
         of the same energy and region, to the looser tolerances of a start."""
         from .geodesic import start_path
         from .multilevel import multilevel_start
+        from .parallel import map_forked
 
         s = self.settings
 
@@ -619,7 +622,20 @@ class _Job:
                                      spd=spd)
             return problem.path(result.x).numpy(), result
 
-        Z, self.lam0, info = multilevel_start(solve, self.zA, self.zB, self.K)
+        used = {"workers": 1, "serial_because": None}
+
+        def map_midpoints(solve, tasks):
+            # The midpoints of a level are independent solves of one small pattern: on several cores at once
+            # (nric.parallel), each returning its path and what the start needs of its result.
+            results, n_workers, why = map_forked(lambda *task: _midpoint_outcome(*solve(*task)), tasks)
+            used["workers"] = max(used["workers"], n_workers)
+            used["serial_because"] = used["serial_because"] or why
+            return results
+
+        Z, self.lam0, info = multilevel_start(solve, self.zA, self.zB, self.K, map_midpoints=map_midpoints)
+        info["workers"] = used["workers"]
+        if used["serial_because"]:
+            info["serial_because"] = used["serial_because"]
         # The start's own factors (its coarse path and the midpoints, kept in the space's pool for the next
         # call of those patterns) are not needed by the full solve, which is the peak: let them go (5186-vertex
         # limb K = 16: 0.16 GB). A later call analyses them again from the kept ordering (0.5 s).
@@ -805,6 +821,13 @@ def _unknowns(topo, zA, zB, skip, skip_tol, skip_rings, isometric, settings, coo
         return None, None, None
     settings["region"]["held"] = True
     return free_indices(topo, edges=region.free_edges), region.constrained_vertices, None
+
+
+def _midpoint_outcome(Z, result):
+    """A start solve's path and what :func:`nric.multilevel.multilevel_start` reads of its result (small to send
+    back from a worker process)."""
+    return Z, SimpleNamespace(lam=getattr(result, "lam", None), success=bool(result.success),
+                              stats=SimpleNamespace(n_iterations=int(result.stats.n_iterations)))
 
 
 def _run_solver(problem, x0, solver, tol, max_iter, spd_backend, callback, max_time=None, start_only=False,

@@ -39,10 +39,13 @@ that must coexist).
 
 from __future__ import annotations
 
+import sys
+import weakref
+
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import NRICError
+from .errors import NRICError, NRICInternalError
 from .linalg import NotPositiveDefiniteError, PatternFactors, SPDSolver, csr_view, nested_dissection_order
 from .memory import release_free_heap
 
@@ -179,15 +182,7 @@ class _Level:
 
     def matvec(self, X):
         """``A X`` (needs ``keep_diagonal``)."""
-        Y = np.empty_like(X)
-        for k in range(self.nb):
-            y = self.diag[k] @ X[k]
-            if k > 0:
-                y += self.lower[k - 1] @ X[k - 1]
-            if k < self.nb - 1:
-                y += self.upper[k] @ X[k + 1]
-            Y[k] = y
-        return Y
+        return _block_rows_product(self, X, range(self.nb))
 
     def sweep(self, R, X, order, zero_start=False):
         """Block Gauss-Seidel for ``A X = R`` in place over ``X``, blocks in ``order``; ``zero_start``: ``X``
@@ -202,6 +197,145 @@ class _Level:
         return X
 
 
+def _block_rows_product(level, X, rows):
+    """Block rows ``rows`` (consecutive) of ``A X`` (``level`` keeps its diagonal blocks)."""
+    Y = np.empty((len(rows), X.shape[1]))
+    for i, k in enumerate(rows):
+        y = level.diag[k] @ X[k]
+        if k > 0:
+            y += level.lower[k - 1] @ X[k - 1]
+        if k < level.nb - 1:
+            y += level.upper[k] @ X[k + 1]
+        Y[i] = y
+    return Y
+
+
+def _half_sweep(level, R, X, blocks, factors, below=None, above=None, zero_start=False):
+    """Block Gauss-Seidel over ``blocks`` (consecutive, in the order given) for ``A X = R`` in place over ``X``;
+    ``below`` / ``above``: the value of the block just outside the range, on the side it names, as it was when
+    the sweep began (the other process may be writing it). ``zero_start``: blocks not yet visited are zero."""
+    first, last = min(blocks), max(blocks)
+    for k in blocks:
+        s = R[k].copy()
+        if k > 0:
+            left = below if (k == first and below is not None) else X[k - 1]
+            s -= level.lower[k - 1] @ left
+        if k < level.nb - 1 and not zero_start:
+            right = above if (k == last and above is not None) else X[k + 1]
+            s -= level.upper[k] @ right
+        X[k] = factors[k].solve(s)
+    return X
+
+
+class _BlockWorker:
+    """The fine level's blocks ``split ..`` in a forked process (issue 17, item 5: both cores): it factorises them
+    and runs its part of every sweep, side by side with this process's blocks ``.. split``.
+
+    The two halves of a sweep run at once, each a Gauss-Seidel sweep over its range with the other range's
+    boundary block as it was when the sweep began (a hybrid Gauss-Seidel of two time windows). Forward then
+    backward this is still the symmetric smoother of a symmetric V-cycle (each half's backward sweep is its
+    forward one's adjoint, and ``D - A_interface`` is positive definite: it is similar to the principal
+    submatrix of the two boundary blocks), so PCG keeps an SPD preconditioner; only one coupling in time is
+    lagged, so the iteration counts stay those of the serial sweep (measured: finger K = 16 85 -> 86).
+    Red-black ordering would parallelise every coupling instead and cost a fifth to a third more iterations
+    (finger K = 8 / 16: 89 -> 107, 85 -> 112).
+
+    Forked after the fine blocks' data exists, the process reads it (and the coupling blocks, the factor
+    pattern and its symbolic analyses, made here beforehand) from the inherited memory; the right-hand sides,
+    the iterate and the two boundary blocks travel through one shared mapping, the commands through a pipe. It
+    lives as long as the factor (:meth:`stop`)."""
+
+    def __init__(self, level, split, factorize):
+        import mmap
+        import multiprocessing
+
+        nb, nf = level.nb, level.upper[0].shape[0]
+        self.level, self.split, self.nb = level, split, nb
+        self._buffer = mmap.mmap(-1, (2 * nb + 2) * nf * 8)  # anonymous and shared with the fork
+        arrays = np.frombuffer(self._buffer, np.float64).reshape(2 * nb + 2, nf)
+        self.R, self.X, self.edge = arrays[:nb], arrays[nb: 2 * nb], arrays[2 * nb:]
+        self._conn, child = multiprocessing.Pipe()
+        self._process = multiprocessing.get_context("fork").Process(
+            target=_BlockWorker._serve, args=(self, child, factorize), daemon=True)
+        self._process.start()
+        child.close()
+        self._alive = True
+
+    def _serve(self, conn, factorize):
+        """The forked process: factorise the blocks ``split ..``, then sweep on command until told to stop."""
+        torch = sys.modules.get("torch")
+        if torch is not None:
+            torch.set_num_threads(1)  # see nric.parallel
+        try:
+            factors = {k: factorize(k) for k in range(self.split, self.nb)}
+        except NotPositiveDefiniteError as exc:
+            conn.send(("not positive definite", str(exc)))
+            return
+        except BaseException as exc:  # reported to the parent, which raises
+            conn.send(("error", repr(exc)))
+            return
+        conn.send(("factorised", len(factors)))
+        mine = range(self.split, self.nb)
+        while True:  # commands: one per sweep
+            command = conn.recv()
+            if command == "stop":
+                return
+            try:
+                order = list(mine) if command[0] == "forward" else list(reversed(mine))
+                _half_sweep(self.level, self.R, self.X, order, factors, below=self.edge[0],
+                            zero_start=command[1])
+                conn.send(("done", None))
+            except BaseException as exc:
+                conn.send(("error", repr(exc)))
+                return
+
+    def _reply(self, expected):
+        try:
+            kind, value = self._conn.recv()
+        except (EOFError, OSError):
+            kind, value = "error", "the block worker process ended"
+        if kind == expected:
+            return value
+        self.stop()
+        if kind == "not positive definite":
+            raise NotPositiveDefiniteError(value)
+        raise NRICInternalError(f"time multigrid block worker: {value}")
+
+    def factorised(self) -> int:
+        """Wait for the worker's factorisations: how many it made (raises NotPositiveDefiniteError as
+        the factorisation of a fine block does here)."""
+        return self._reply("factorised")
+
+    def sweep(self, factors, R, X, forward: bool, zero_start: bool = False):
+        """One sweep of the whole fine level (this process: blocks ``.. split``, the worker the rest) for
+        ``A X = R``; ``R``, ``X`` the shared buffers (:attr:`R`, :attr:`X`), ``X`` updated in place."""
+        h = self.split
+        self.edge[0] = X[h - 1]  # what the worker's first block sees below it
+        self.edge[1] = X[h]  # what this process's last block sees above it
+        self._conn.send(("forward" if forward else "backward", zero_start))
+        order = range(h) if forward else range(h - 1, -1, -1)
+        _half_sweep(self.level, R, X, order, factors, above=self.edge[1], zero_start=zero_start)
+        self._reply("done")
+        return X
+
+    def stop(self):
+        if not self._alive:
+            return
+        self._alive = False
+        try:
+            self._conn.send("stop")
+        except (BrokenPipeError, OSError):
+            pass
+        self._process.join(timeout=10)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join()
+        self._conn.close()
+        # The process object holds the factorisation closure (the block data), this the fine level: let both go
+        # with the factor, not at the solver's next factorisation.
+        self._process = self.level = self.R = self.X = self.edge = None
+
+
 class TimeMultigridFactor:
     """``M^-1`` by PCG with the V-cycle in time (made by :meth:`TimeMultigridSolver.factorize`).
 
@@ -210,6 +344,7 @@ class TimeMultigridFactor:
 
     def __init__(self, owner, levels, Ws, nf, tol, max_iter):
         self._owner, self.levels, self.Ws, self.nf = owner, levels, Ws, nf
+        self.worker = None  # a _BlockWorker holding part of the fine level (set by the owner)
         self.tol, self.max_iter = tol, max_iter
         self.n_solves = 0
         self.n_iterations = 0  # PCG iterations over all solves with this factor
@@ -220,16 +355,27 @@ class TimeMultigridFactor:
         lev = self.levels[level]
         if lev.nb == 1:
             return lev.factors[0].solve(R[0])[None, :]
-        X = lev.sweep(R, np.zeros_like(R), range(lev.nb), zero_start=True)
+        worker = self.worker if level == 0 else None
+        if worker is not None:
+            worker.R[:] = R
+            worker.X[:] = 0.0
+            R, X = worker.R, worker.X
+            worker.sweep(lev.factors, R, X, forward=True, zero_start=True)
+        else:
+            X = lev.sweep(R, np.zeros_like(R), range(lev.nb), zero_start=True)
         if level + 1 < len(self.levels):
             W = self.Ws[level]
             # After a forward sweep from zero, A_kk x_k = r_k - A_k,k-1 x_k-1 holds exactly, so the residual of
             # block k is -A_k,k+1 x_k+1 alone: one product per block instead of a whole matvec (finger K = 4:
-            # the products took a third of the cycle).
+            # the products took a third of the cycle). With the worker, its first block saw zero below it.
             residual = np.zeros_like(R)
             for k in range(lev.nb - 1):
                 residual[k] = -(lev.upper[k] @ X[k + 1])
+            if worker is not None:
+                residual[worker.split] -= lev.lower[worker.split - 1] @ X[worker.split - 1]
             X += W @ self._cycle(level + 1, W.T @ residual)
+        if worker is not None:
+            return worker.sweep(lev.factors, R, X, forward=False).copy()
         return lev.sweep(R, X, range(lev.nb - 1, -1, -1))
 
     def precondition(self, r: np.ndarray) -> np.ndarray:
@@ -343,6 +489,10 @@ class TimeMultigridSolver:
         self._gram_slots = None  # where the entries of a block's J_k^T J_k go (see _add_gram)
         self._jacobian_csr = None  # the CSR structure of a Jacobian block (see _add_gram)
         self.keep_blocks = False  # keep the coarse levels' diagonal blocks as matrices too (tests; more memory)
+        # Processes for the fine level: None asks nric.parallel (NRIC_NUM_THREADS, else the cores); 1 keeps it
+        # in this process. workers_used: 2 once a factor had a _BlockWorker.
+        self.workers, self.workers_used = None, 1
+        self._worker = None
         self._jacobian_map = None  # the same for J (see _jacobian_blocks)
 
     @classmethod
@@ -561,6 +711,7 @@ class TimeMultigridSolver:
         has_J = J is not None and J.shape[0] > 0 and rho > 0
         if self._pattern is None:
             self._set_pattern(M, J if has_J else None)
+        self.stop_worker()
         blocks = self._blocks(M)
         if blocks is None:  # a pattern wider than the analysed one: analyse again (not seen on path problems)
             self._set_pattern(M, J if has_J else None, old=self._pattern)
@@ -603,6 +754,7 @@ class TimeMultigridSolver:
 
         if self._pattern is None:
             self._set_pattern(union(), J if has_J else None)
+        self.stop_worker()  # the last factor's worker and its factors: gone before this step's block data
         release_free_heap()  # the last step's temporaries, before this step's block data (see nric.memory)
         parts = self._part_blocks(H, HC)
         if parts is None:  # a pattern wider than the analysed one: analyse again (not seen on path problems)
@@ -655,39 +807,80 @@ class TimeMultigridSolver:
         # by M through them, so M itself is not kept (finger K = 32: 19M entries, 0.23 GB).
         fine = _Level(self._pattern, Ad, Ao, keep_diagonal=True)
         Ao = None
-        fine.factors = [self._factor(0, k, Ad[k]) for k in range(nb)]  # raises: a principal submatrix of M
-        levels, Ws, Ks = [fine], [], [nb + 1]
-        if nb > 1:
-            N = np.ones(nb)
-            for level, (Kl, Kc) in enumerate(zip(grids, grids[1:])):
-                W = time_interpolation(Kl, Kc)
-                if first is not None:
-                    (Hd, Ho), first = first, None
-                else:
-                    Hd, Ho = _coarse_blocks(W, Hd, Ho, self._pattern.transpose)
-                if Jd is not None:
-                    w1 = W.sum(axis=1)
-                    # Each coarse shape keeps m constraints: the hat-weighted average of its fine shapes' rows,
-                    # weighted by the fine nodes' lumped multiplier mass.
-                    Jd = (W * w1[:, None]).T @ Jd
-                    N = W.T @ (N * w1)
-                    Acd = Hd.copy()
-                    for j in range(Kc - 1):  # loop over coarse shapes (time)
-                        self._add_gram(Acd[j], rho / N[j], Jd[j], jpattern)
-                else:
-                    Acd = Hd
-                try:
-                    coarse = [self._factor(level + 1, j, Acd[j]) for j in range(Kc - 1)]
-                except NotPositiveDefiniteError:
-                    # A_c is not a principal submatrix or Galerkin product of M: its failure proves nothing
-                    # about M. Stop the hierarchy above it (symmetric GS alone below: still SPD).
-                    break
-                levels.append(_Level(self._pattern, Acd, Ho, self.keep_blocks))
-                levels[-1].factors = coarse
-                Ws.append(W)
-                Ks.append(Kc)
+        split = self._worker_split(nb, grids)
+        worker = None
+        if split is None:
+            fine.factors = [self._factor(0, k, Ad[k]) for k in range(nb)]  # raises: a principal submatrix of M
+        else:
+            for k in range(split, nb):  # the worker's symbolic analyses, made once here (it inherits them)
+                self._factors.analyse((0, k), Ad[k])
+            # This process's blocks first: factorised after the fork, their factors (pages the fork shares)
+            # would be copied page by page. The worker's factorisations then run beside the coarse levels'.
+            fine.factors = [self._factor(0, k, Ad[k]) for k in range(split)] + [None] * (nb - split)
+            worker = self._worker = _BlockWorker(fine, split, lambda k: self._factor(0, k, Ad[k]))
+        try:  # the worker, if any, ends with whatever ends this
+            levels, Ws, Ks = [fine], [], [nb + 1]
+            if nb > 1:
+                N = np.ones(nb)
+                for level, (Kl, Kc) in enumerate(zip(grids, grids[1:])):
+                    W = time_interpolation(Kl, Kc)
+                    if first is not None:
+                        (Hd, Ho), first = first, None
+                    else:
+                        Hd, Ho = _coarse_blocks(W, Hd, Ho, self._pattern.transpose)
+                    if Jd is not None:
+                        w1 = W.sum(axis=1)
+                        # Each coarse shape keeps m constraints: the hat-weighted average of its fine shapes' rows,
+                        # weighted by the fine nodes' lumped multiplier mass.
+                        Jd = (W * w1[:, None]).T @ Jd
+                        N = W.T @ (N * w1)
+                        Acd = Hd.copy()
+                        for j in range(Kc - 1):  # loop over coarse shapes (time)
+                            self._add_gram(Acd[j], rho / N[j], Jd[j], jpattern)
+                    else:
+                        Acd = Hd
+                    try:
+                        coarse = [self._factor(level + 1, j, Acd[j]) for j in range(Kc - 1)]
+                    except NotPositiveDefiniteError:
+                        # A_c is not a principal submatrix or Galerkin product of M: its failure proves nothing
+                        # about M. Stop the hierarchy above it (symmetric GS alone below: still SPD).
+                        break
+                    levels.append(_Level(self._pattern, Acd, Ho, self.keep_blocks))
+                    levels[-1].factors = coarse
+                    Ws.append(W)
+                    Ks.append(Kc)
+        except BaseException:
+            if worker is not None:
+                worker.stop()
+            raise
         self.levels_used = Ks
-        return TimeMultigridFactor(self, levels, Ws, nf, self.tol, self.max_iter)
+        factor = TimeMultigridFactor(self, levels, Ws, nf, self.tol, self.max_iter)
+        if worker is not None:
+            self.n_block_factorizations += worker.factorised()  # raises where one of its blocks failed
+            factor.worker = worker
+            self.workers_used = 2
+            weakref.finalize(factor, worker.stop)  # its factors go with the factor (sqp drops it before the
+            # next point's derivatives)
+        return factor
+
+    def _worker_split(self, nb, grids):
+        """The first fine block of a :class:`_BlockWorker`, or None where the fine level stays in this process:
+        one worker asked for (``NRIC_NUM_THREADS=1``), a fork not safe now, another backend than cvxopt, or
+        fewer than 4 blocks. Half the blocks each: the coarse levels run between the sweeps, while the worker
+        waits, so only the sweeps are to balance."""
+        if self.backend != "cvxopt" or nb < 4 or self.workers == 1:
+            return None
+        from .parallel import fork_unsafe_reason, requested_workers
+
+        if (self.workers or requested_workers()) < 2 or fork_unsafe_reason() is not None:
+            return None
+        return nb // 2
+
+    def stop_worker(self):
+        """End the block worker of the last factor, if any (its factors with it)."""
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
 
     def _factor(self, level, k, data):
         self.n_block_factorizations += 1

@@ -409,3 +409,74 @@ def test_entries_beyond_the_band_or_the_pattern_are_refused(first_step):
         zero.data[zero.indptr[row] + np.searchsorted(zero.indices[zero.indptr[row]:zero.indptr[row + 1]], col)] = 0
     assert zero.nnz == M.nnz + 2
     solver.factorize(zero, J, rho)
+
+
+# ---------------------------------------------------------------------------------------------- both cores
+def _solver(problem, workers):
+    solver = TimeMultigridSolver.for_problem(problem)
+    solver.workers = workers
+    return solver
+
+
+def test_block_worker_keeps_the_vcycle_spd_and_the_solves_accurate(first_step):
+    """Half the fine blocks in a forked process (hybrid Gauss-Seidel of two time windows): the V-cycle stays
+    symmetric positive definite, PCG reaches the tolerance in about the serial sweep's iterations, and the
+    solution is the serial one's to that tolerance."""
+    problem, M, J, rho = first_step
+    serial_solver, split_solver = _solver(problem, 1), _solver(problem, 2)
+    serial, split = serial_solver.factorize(M, J, rho), split_solver.factorize(M, J, rho)
+    assert serial.worker is None and split.worker is not None and split_solver.workers_used == 2
+    assert split.worker._process.is_alive()
+    assert split_solver.n_block_factorizations == serial_solver.n_block_factorizations
+    rng = np.random.default_rng(5)
+    x, y = rng.standard_normal(M.shape[0]), rng.standard_normal(M.shape[0])
+    Bx, By = split.precondition(x), split.precondition(y)
+    assert abs(x @ By - y @ Bx) <= 1e-12 * np.linalg.norm(x) * np.linalg.norm(By)
+    assert x @ Bx > 0 and y @ By > 0
+    assert not np.array_equal(Bx, serial.precondition(x))  # another smoother, not the serial one run twice
+    serial.tol = split.tol = 1e-10
+    b = rng.standard_normal(M.shape[0])
+    xs, xp = serial.solve(b), split.solve(b)
+    assert np.linalg.norm(b - M @ xp) <= 1e-9 * np.linalg.norm(b)
+    assert np.linalg.norm(xp - xs) <= 1e-8 * np.linalg.norm(xs)
+    assert split.n_iterations <= serial.n_iterations + 2
+    process = split.worker._process
+    del split  # the worker and its factors go with the factor
+    assert not process.is_alive()
+
+
+def test_block_worker_reports_an_indefinite_block(first_step):
+    """A block of the worker's half that is not positive definite fails there and raises here, as the serial
+    factorisation does; the worker has ended."""
+    problem, M, J, rho = first_step
+    nf, nb = problem.n_free, len(problem.free_shapes)
+    last = slice((nb - 1) * nf, nb * nf)
+    lowest = np.linalg.eigvalsh(M[last, last].toarray())[0]
+    shift = np.zeros(M.shape[0])
+    shift[last] = 1.01 * lowest
+    shifted = (M - sp.diags(shift)).tocsr()
+    solver = _solver(problem, 2)
+    with pytest.raises(NotPositiveDefiniteError, match="CHOLMOD"):
+        solver.factorize(shifted, J, rho)
+    assert solver._worker is not None and not solver._worker._alive
+
+
+def test_one_worker_and_unsafe_forks_keep_the_fine_level_here(first_step, monkeypatch):
+    problem, M, J, rho = first_step
+    monkeypatch.setenv("NRIC_NUM_THREADS", "1")
+    assert TimeMultigridSolver.for_problem(problem).factorize(M, J, rho).worker is None
+    monkeypatch.setenv("NRIC_NUM_THREADS", "2")
+    monkeypatch.setattr("nric.parallel.fork_unsafe_reason", lambda: "a test says so")
+    assert TimeMultigridSolver.for_problem(problem).factorize(M, J, rho).worker is None
+
+
+def test_multigrid_interpolation_on_two_processes_matches_direct(monkeypatch):
+    monkeypatch.setenv("NRIC_NUM_THREADS", "2")
+    A, B, F = _pair("plate")
+    space = ShapeSpace(F, n_vertices=len(A))
+    direct = space.interpolate(A, B, 8, linear_solver="direct")
+    mg = space.interpolate(A, B, 8, linear_solver="multigrid")
+    assert direct.success and mg.success
+    assert mg.settings["linear_solver_stats"]["processes"] == 2
+    assert abs(mg.path_energy - direct.path_energy) <= 1e-10 * direct.path_energy
+    assert mg.max_integrability_violation <= 1e-9
