@@ -13,13 +13,22 @@ from nric.parallel import map_forked, requested_workers
 from nric.space import ShapeSpace
 
 
+@pytest.fixture
+def forks_allowed(monkeypatch):
+    """Forks as from a fresh process: earlier tests of the suite leave idle daemon threads behind (Dask's offload
+    pool), which the library's rule (no fork while other threads run) counts."""
+    others = [t for t in threading.enumerate() if t is not threading.current_thread()]
+    assert all(t.daemon for t in others), f"non-daemon threads left running: {others}"
+    monkeypatch.setattr("nric.parallel.fork_unsafe_reason", lambda: None)
+
+
 def _task(seed, n):
     rng = np.random.default_rng(seed)
     A = rng.standard_normal((n, n))
     return np.linalg.solve(A @ A.T + n * np.eye(n), rng.standard_normal(n))
 
 
-def test_forked_map_gives_the_serial_results_in_order():
+def test_forked_map_gives_the_serial_results_in_order(forks_allowed):
     tasks = [(seed, 30 + seed) for seed in range(5)]
     results, n_workers, note = map_forked(_task, tasks, workers=2)
     assert n_workers == 2 and note is None
@@ -27,7 +36,7 @@ def test_forked_map_gives_the_serial_results_in_order():
         np.testing.assert_array_equal(got, _task(seed, n))
 
 
-def test_a_closure_runs_in_the_workers_and_its_errors_come_back():
+def test_a_closure_runs_in_the_workers_and_its_errors_come_back(forks_allowed):
     offset = np.arange(4.0)  # captured state, not sent: the workers inherit it
     results, _, _ = map_forked(lambda k: offset + k, [(1,), (2,)], workers=2)
     np.testing.assert_array_equal(results[1], offset + 2)
@@ -64,7 +73,7 @@ def test_a_bad_thread_count_is_named(monkeypatch, value):
         requested_workers()
 
 
-def test_parallel_midpoints_give_the_serial_start_bit_for_bit(monkeypatch):
+def test_parallel_midpoints_give_the_serial_start_bit_for_bit(monkeypatch, forks_allowed):
     """The midpoint solves of the multilevel start on two processes: the same path, to the last bit, as one
     after the other (the full solve then takes the same steps)."""
     A, F = load_mesh(REPO / "data" / "plate" / "plate_rolledA.ply")

@@ -1,5 +1,7 @@
 """PCG with the V-cycle in time (nric.time_multigrid) as the linear solver of the KKT-Newton path solve."""
 
+import threading
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -412,13 +414,23 @@ def test_entries_beyond_the_band_or_the_pattern_are_refused(first_step):
 
 
 # ---------------------------------------------------------------------------------------------- both cores
+
+@pytest.fixture
+def forks_allowed(monkeypatch):
+    """Forks as from a fresh process: earlier tests of the suite leave idle daemon threads behind (Dask's offload
+    pool), which the library's rule (no fork while other threads run) counts."""
+    others = [t for t in threading.enumerate() if t is not threading.current_thread()]
+    assert all(t.daemon for t in others), f"non-daemon threads left running: {others}"
+    monkeypatch.setattr("nric.parallel.fork_unsafe_reason", lambda: None)
+
+
 def _solver(problem, workers):
     solver = TimeMultigridSolver.for_problem(problem)
     solver.workers = workers
     return solver
 
 
-def test_block_worker_keeps_the_vcycle_spd_and_the_solves_accurate(first_step):
+def test_block_worker_keeps_the_vcycle_spd_and_the_solves_accurate(first_step, forks_allowed):
     """Half the fine blocks in a forked process (hybrid Gauss-Seidel of two time windows): the V-cycle stays
     symmetric positive definite, PCG reaches the tolerance in about the serial sweep's iterations, and the
     solution is the serial one's to that tolerance."""
@@ -445,7 +457,7 @@ def test_block_worker_keeps_the_vcycle_spd_and_the_solves_accurate(first_step):
     assert not process.is_alive()
 
 
-def test_block_worker_reports_an_indefinite_block(first_step):
+def test_block_worker_reports_an_indefinite_block(first_step, forks_allowed):
     """A block of the worker's half that is not positive definite fails there and raises here, as the serial
     factorisation does; the worker has ended."""
     problem, M, J, rho = first_step
@@ -470,7 +482,7 @@ def test_one_worker_and_unsafe_forks_keep_the_fine_level_here(first_step, monkey
     assert TimeMultigridSolver.for_problem(problem).factorize(M, J, rho).worker is None
 
 
-def test_multigrid_interpolation_on_two_processes_matches_direct(monkeypatch):
+def test_multigrid_interpolation_on_two_processes_matches_direct(monkeypatch, forks_allowed):
     monkeypatch.setenv("NRIC_NUM_THREADS", "2")
     A, B, F = _pair("plate")
     space = ShapeSpace(F, n_vertices=len(A))
