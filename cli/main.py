@@ -173,13 +173,13 @@ def configure_torch_threads() -> int:
     Small tensor operations run faster single-threaded on small machines; call this at the start of every
     handler that computes with torch.
     """
-    raw = os.environ.get(THREADS_ENV, "1")
+    from nric.errors import NRICError
+    from nric.parallel import env_thread_count
+
     try:
-        n_threads = int(raw)
-    except ValueError:
-        n_threads = 0
-    if n_threads < 1:
-        raise UserError(f"{THREADS_ENV} must be a positive integer, got {raw!r}")
+        n_threads = env_thread_count(default=1)
+    except NRICError as exc:
+        raise UserError(str(exc)) from None
     # The BLAS that CHOLMOD calls (cvxopt's OpenBLAS, loaded at the first factorisation, after this) reads these
     # when it loads; a variable the user set is kept. Two BLAS threads did not pay (finger K = 8: 25.0 s against
     # 25.3 s with one) and cost at K = 4 (7.1 s against 6.8 s).

@@ -23,7 +23,7 @@ import threading
 
 from .errors import NRICError
 
-__all__ = ["THREADS_ENV", "usable_cores", "requested_workers", "fork_unsafe_reason", "map_forked"]
+__all__ = ["THREADS_ENV", "usable_cores", "env_thread_count", "requested_workers", "fork_unsafe_reason", "map_forked"]
 
 THREADS_ENV = "NRIC_NUM_THREADS"
 
@@ -36,11 +36,11 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def requested_workers() -> int:
-    """``$NRIC_NUM_THREADS`` where set, else :func:`usable_cores`."""
+def env_thread_count(default: int | None = None) -> int:
+    """``$NRIC_NUM_THREADS`` as a positive integer; where unset, ``default`` (None: :func:`usable_cores`)."""
     raw = os.environ.get(THREADS_ENV)
     if raw is None or raw.strip() == "":
-        return usable_cores()
+        return usable_cores() if default is None else int(default)
     try:
         n = int(raw)
     except ValueError:
@@ -48,6 +48,11 @@ def requested_workers() -> int:
     if n < 1:
         raise NRICError(f"{THREADS_ENV} must be a positive integer, got {raw!r}")
     return n
+
+
+def requested_workers() -> int:
+    """The processes asked for: ``$NRIC_NUM_THREADS`` where set, else :func:`usable_cores`."""
+    return env_thread_count()
 
 
 def fork_unsafe_reason() -> str | None:

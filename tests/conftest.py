@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -167,3 +168,12 @@ def assert_one_line_error(code, err, program, *fragments):
     assert len(lines) == 1 and lines[0].startswith(f"{program}: error: "), err
     for fragment in fragments:
         assert fragment in lines[0], (fragment, lines[0])
+
+
+@pytest.fixture
+def forks_allowed(monkeypatch):
+    """Forks as from a fresh process: earlier tests of the suite leave idle daemon threads behind (Dask's offload
+    pool), which the library's rule (no fork while other threads run) counts."""
+    others = [t for t in threading.enumerate() if t is not threading.current_thread()]
+    assert all(t.daemon for t in others), f"non-daemon threads left running: {others}"
+    monkeypatch.setattr("nric.parallel.fork_unsafe_reason", lambda: None)

@@ -13,15 +13,6 @@ from nric.parallel import map_forked, requested_workers
 from nric.space import ShapeSpace
 
 
-@pytest.fixture
-def forks_allowed(monkeypatch):
-    """Forks as from a fresh process: earlier tests of the suite leave idle daemon threads behind (Dask's offload
-    pool), which the library's rule (no fork while other threads run) counts."""
-    others = [t for t in threading.enumerate() if t is not threading.current_thread()]
-    assert all(t.daemon for t in others), f"non-daemon threads left running: {others}"
-    monkeypatch.setattr("nric.parallel.fork_unsafe_reason", lambda: None)
-
-
 def _task(seed, n):
     rng = np.random.default_rng(seed)
     A = rng.standard_normal((n, n))

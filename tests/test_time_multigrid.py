@@ -1,7 +1,5 @@
 """PCG with the V-cycle in time (nric.time_multigrid) as the linear solver of the KKT-Newton path solve."""
 
-import threading
-
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -414,15 +412,6 @@ def test_entries_beyond_the_band_or_the_pattern_are_refused(first_step):
 
 
 # ---------------------------------------------------------------------------------------------- both cores
-
-@pytest.fixture
-def forks_allowed(monkeypatch):
-    """Forks as from a fresh process: earlier tests of the suite leave idle daemon threads behind (Dask's offload
-    pool), which the library's rule (no fork while other threads run) counts."""
-    others = [t for t in threading.enumerate() if t is not threading.current_thread()]
-    assert all(t.daemon for t in others), f"non-daemon threads left running: {others}"
-    monkeypatch.setattr("nric.parallel.fork_unsafe_reason", lambda: None)
-
 
 def _solver(problem, workers):
     solver = TimeMultigridSolver.for_problem(problem)
