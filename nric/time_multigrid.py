@@ -187,14 +187,7 @@ class _Level:
     def sweep(self, R, X, order, zero_start=False):
         """Block Gauss-Seidel for ``A X = R`` in place over ``X``, blocks in ``order``; ``zero_start``: ``X``
         is zero where not yet visited (the first forward sweep skips the products with those blocks)."""
-        for k in order:
-            s = R[k].copy()
-            if k > 0:
-                s -= self.lower[k - 1] @ X[k - 1]
-            if k < self.nb - 1 and not zero_start:
-                s -= self.upper[k] @ X[k + 1]
-            X[k] = self.factors[k].solve(s)
-        return X
+        return _half_sweep(self, R, X, order, self.factors, zero_start=zero_start)
 
 
 def _block_rows_product(level, X, rows):
@@ -211,8 +204,8 @@ def _block_rows_product(level, X, rows):
 
 
 def _half_sweep(level, R, X, blocks, factors, below=None, above=None, zero_start=False):
-    """Block Gauss-Seidel over ``blocks`` (consecutive, in the order given) for ``A X = R`` in place over ``X``;
-    ``below`` / ``above``: the value of the block just outside the range, on the side it names, as it was when
+    """Block Gauss-Seidel over ``blocks`` (consecutive, in the order given) for ``A X = R`` in place over ``X``
+    (:meth:`_Level.sweep`, or one process's half of it, see :class:`_BlockWorker`); ``below`` / ``above``: the value of the block just outside the range, on the side it names, as it was when
     the sweep began (the other process may be writing it). ``zero_start``: blocks not yet visited are zero."""
     first, last = min(blocks), max(blocks)
     for k in blocks:
@@ -236,7 +229,8 @@ class _BlockWorker:
     backward this is still the symmetric smoother of a symmetric V-cycle (each half's backward sweep is its
     forward one's adjoint, and ``D - A_interface`` is positive definite: it is similar to the principal
     submatrix of the two boundary blocks), so PCG keeps an SPD preconditioner; only one coupling in time is
-    lagged, so the iteration counts stay those of the serial sweep (measured: finger K = 16 85 -> 86).
+    lagged, so the iteration counts stay near the serial sweep's (finger K = 8 / 16 / 32: 89 -> 93, 85 -> 85,
+    122 -> 130).
     Red-black ordering would parallelise every coupling instead and cost a fifth to a third more iterations
     (finger K = 8 / 16: 89 -> 107, 85 -> 112).
 
