@@ -72,6 +72,20 @@ class PatternAssembler:
         self.indptr = np.concatenate([[0], np.cumsum(np.bincount(r, minlength=self.shape[0]))]).astype(index)
         self.indices = c.astype(index)
 
+    @classmethod
+    def from_structure(cls, indptr, indices, slot, shape) -> "PatternAssembler":
+        """The assembler whose CSR structure is ``(indptr, indices)`` (sorted, no duplicates) and whose ``k``-th
+        contribution lands in entry ``slot[k]``: what the constructor makes from the contributions' coordinates,
+        for callers that know the structure without sorting them."""
+        self = cls.__new__(cls)
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.nnz = int(len(indices))
+        index = np.int32 if max(self.shape + (len(slot), self.nnz)) < 2**31 else np.int64
+        self._slot = np.asarray(slot).astype(index)
+        self.indptr = np.asarray(indptr).astype(index)
+        self.indices = np.asarray(indices).astype(index)
+        return self
+
     def values(self, coo_values) -> np.ndarray:
         """Summed values in CSR order."""
         data = np.zeros(self.nnz)

@@ -269,33 +269,81 @@ class ShapeProblem:
         return assembler.assembler.csr(np.zeros(assembler.assembler.nnz))
 
     def _build_hessian_pattern(self, blocks):
-        """COO coordinates of every block contribution, once; ``picks`` select the values that land inside."""
+        """COO coordinates of every block contribution, once; ``picks`` select the values that land inside.
+
+        The contributions are every pair's copy of one local pattern per block kind, shifted to the pair's
+        shapes, so the CSR structure and the position of each contribution in it are made from the local
+        patterns (sorted once, one pair's size) and block offsets: no sort of all contributions (finger K = 32:
+        4.2 -> 0.6 s). The structure and the positions are those of sorting them all (tests/test_space.py)."""
         nf, pos, slot = self.n_free, self._pos, self._slot
-        i, j = self.pairs[:, :1], self.pairs[:, 1:]
-        rows_all, cols_all, picks = [], [], []
-        # block key -> (shape of the row variable, shape of the column variable) of every pair
-        shapes_of = {"ref_ref": (i, i), "def_def": (j, j), "ref_def": (i, j)}
+        first, second = self.pairs[:, 0], self.pairs[:, 1]
+        shapes_of = {"ref_ref": (first, first), "def_def": (second, second), "ref_def": (first, second)}
+        picks, kinds = [], []  # kinds: (row shapes, column shapes, local rows, local columns) per pair
         for key in ("ref_ref", "def_def", "ref_def"):
             if key not in blocks:
                 continue
             r_loc, c_loc, _ = blocks[key]
             sa, sb = slot[shapes_of[key][0]], slot[shapes_of[key][1]]
-            pr, pc = pos[np.asarray(r_loc)][None, :], pos[np.asarray(c_loc)][None, :]
-            ok = (sa >= 0) & (sb >= 0) & (pr >= 0) & (pc >= 0)
-            gr = (sa * nf + pr)[ok]
-            gc = (sb * nf + pc)[ok]
-            rows_all.append(gr)
-            cols_all.append(gc)
-            if key == "ref_def":
-                rows_all.append(gc)
-                cols_all.append(gr)
-            picks.append((key, ok, key == "ref_def"))
-        rows = np.concatenate(rows_all) if rows_all else np.zeros(0, np.int64)
-        cols = np.concatenate(cols_all) if cols_all else np.zeros(0, np.int64)
-        # Keep the diagonal in the pattern so shifts never change the structure.
-        diag = np.arange(self.n)
-        assembler = PatternAssembler(np.concatenate([rows, diag]), np.concatenate([cols, diag]), (self.n, self.n))
-        return _HessianAssembly(assembler), picks
+            pr, pc = pos[np.asarray(r_loc)], pos[np.asarray(c_loc)]
+            pair_ok, entry_ok = (sa >= 0) & (sb >= 0), (pr >= 0) & (pc >= 0)
+            kinds.append((sa[pair_ok], sb[pair_ok], pr[entry_ok], pc[entry_ok]))
+            if key == "ref_def":  # and its transpose, the lower block
+                kinds.append((sb[pair_ok], sa[pair_ok], pc[entry_ok], pr[entry_ok]))
+            picks.append((key, pair_ok[:, None] & entry_ok[None, :], key == "ref_def"))
+        # The diagonal stays in the pattern so that shifts never change the structure.
+        n_shapes_free = self.n // nf if nf else 0
+        every = np.arange(n_shapes_free, dtype=np.int64)
+        kinds.append((every, every, np.arange(nf, dtype=np.int64), np.arange(nf, dtype=np.int64)))
+        return _HessianAssembly(_block_pattern_assembler(kinds, nf, self.n)), picks
+
+
+def _block_pattern_assembler(kinds, nf, n):
+    """The :class:`PatternAssembler` of the contributions ``kinds``, each ``(a, b, rows, cols)``: block
+    ``(a[p], b[p])`` (of ``nf x nf`` blocks) receives ``(rows, cols)`` for every ``p``, in that order (kinds after
+    one another, pairs after one another) -- as if all were given to ``PatternAssembler`` as coordinates."""
+    local = []  # per kind: its sorted local keys and each contribution's index among them
+    for _, _, rows, cols in kinds:
+        keys, inverse = np.unique(rows * nf + cols, return_inverse=True)
+        local.append((keys, inverse.reshape(-1)))
+    # The kinds that meet in each block; blocks meeting the same kinds share one union pattern.
+    blocks = {}
+    for t, (a, b, _, _) in enumerate(kinds):
+        for block in zip(a.tolist(), b.tolist()):  # loop over pairs (time): a few per shape
+            blocks.setdefault(block, set()).add(t)
+    unions = {}
+    for members in {frozenset(m) for m in blocks.values()}:
+        keys = np.unique(np.concatenate([local[t][0] for t in members]))
+        row_counts = np.bincount(keys // nf, minlength=nf)
+        in_row = np.arange(len(keys)) - np.repeat(np.cumsum(row_counts) - row_counts, row_counts)
+        where = {t: in_row[np.searchsorted(keys, local[t][0])] for t in members}
+        unions[members] = (keys, row_counts, in_row, where)
+    order = sorted(blocks)  # by block row, then block column: CSR order
+    block_id = {block: i for i, block in enumerate(order)}
+    n_rows = n // nf if nf else 0
+    counts = np.zeros((n_rows, nf), np.int64)
+    for a, b in order:
+        counts[a] += unions[frozenset(blocks[(a, b)])][1]
+    indptr = np.concatenate([[0], np.cumsum(counts.reshape(-1))])
+    offsets = np.empty((len(order), nf), np.int64)  # where each block's part of its rows starts
+    filled = indptr[:-1].reshape(n_rows, nf).copy()
+    nnz = int(indptr[-1])
+    indices = np.empty(nnz, np.int64)
+    for i, (a, b) in enumerate(order):  # loop over blocks (a few per shape)
+        keys, row_counts, in_row, _ = unions[frozenset(blocks[(a, b)])]
+        offsets[i] = filled[a]
+        indices[offsets[i][keys // nf] + in_row] = b * nf + keys % nf
+        filled[a] += row_counts
+    slots = []
+    for t, (a, b, rows, _) in enumerate(kinds):
+        if not len(a):  # no pair of this kind has both shapes free
+            continue
+        ids = np.fromiter((block_id[block] for block in zip(a.tolist(), b.tolist())), np.int64, len(a))
+        # A kind's blocks can belong to different unions (a path's first and last shapes): a union, its positions
+        members = [frozenset(blocks[order[i]]) for i in ids]
+        q_of = {m: unions[m][3][t][local[t][1]] for m in set(members)}
+        slots.append((offsets[ids][:, rows] + np.stack([q_of[m] for m in members])).reshape(-1))
+    slot = np.concatenate(slots) if slots else np.zeros(0, np.int64)
+    return PatternAssembler.from_structure(indptr, indices, slot, (n, n))
 
 
 class PathProblem(ShapeProblem):

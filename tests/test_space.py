@@ -311,3 +311,51 @@ def test_discrete_geodesic_solves_every_pair_on_one_space(sheet):
         want = interpolate(A, pairs[k], F, 3, skip=False)
         got = module.path()[k].detach().numpy()
         assert np.abs(got[1:-1] - want.z[1:-1]).max() <= 1e-9 * np.abs(want.z).max()
+
+
+def _sorted_assembler(problem):
+    """The Hessian's PatternAssembler made the plain way: every contribution's coordinates, sorted."""
+    from nric.energies.shell import HESSIAN_BLOCKS
+    from nric.linalg import PatternAssembler
+
+    nf, pos, slot = problem.n_free, problem._pos, problem._slot
+    i, j = problem.pairs[:, :1], problem.pairs[:, 1:]
+    rows, cols = [], []
+    for key, (a, b) in (("ref_ref", (i, i)), ("def_def", (j, j)), ("ref_def", (i, j))):
+        if key not in HESSIAN_BLOCKS:
+            continue
+        r_loc, c_loc = problem.energy.hessian_pattern(key)
+        pr, pc = pos[np.asarray(r_loc)][None, :], pos[np.asarray(c_loc)][None, :]
+        ok = (slot[a] >= 0) & (slot[b] >= 0) & (pr >= 0) & (pc >= 0)
+        gr, gc = (slot[a] * nf + pr)[ok], (slot[b] * nf + pc)[ok]
+        rows += [gr, gc] if key == "ref_def" else [gr]
+        cols += [gc, gr] if key == "ref_def" else [gc]
+    diag = np.arange(problem.n)
+    return PatternAssembler(np.concatenate(rows + [diag]), np.concatenate(cols + [diag]), (problem.n, problem.n))
+
+
+def test_hessian_structure_equals_sorting_every_contribution(sheet):
+    """The Hessian's structure is made from the local block patterns (no sort of all contributions): the same
+    CSR structure and the same entry for every contribution as sorting them all, for paths, a star, free shapes
+    between fixed ones, pairs in any order and a subset of free entries."""
+    A, B, F = sheet
+    space = ShapeSpace(F)
+    z = [to_nric(V, space.topo) for V in (A, shapes.roll(A, 0.2), B, shapes.roll(A, 0.4), shapes.roll(A, 0.8))]
+    Z = np.stack(z)
+    some = np.flatnonzero(np.random.default_rng(3).random(Z.shape[1]) < 0.6)
+    problems = [space.path_problem(z[0], z[2], K, bending_weight=1e-3) for K in (1, 2, 3, 6)]
+    problems += [
+        space.path_problem(z[0], z[2], 4, bending_weight=0.0),
+        space.path_problem(z[0], z[2], 5, bending_weight=1e-3, free=some),
+        space.problem(Z, [4], [(0, 4), (1, 4), (2, 4), (3, 4)], [0.1, 0.2, 0.3, 0.4], bending_weight=1e-3),
+        space.problem(Z, [1, 3], [(0, 1), (1, 2), (2, 3), (3, 4), (1, 3)], [1.0, 2.0, 1.0, 2.0, 0.5],
+                      bending_weight=1e-3),
+        space.problem(Z, [1, 2, 3], [(3, 4), (2, 3), (1, 2), (0, 1)], 4.0, bending_weight=1e-3, free=some),
+    ]
+    for problem in problems:
+        fast, _ = problem.hessian_structure()
+        fast, plain = fast.assembler, _sorted_assembler(problem)
+        assert fast.shape == plain.shape and fast.nnz == plain.nnz
+        for name in ("indptr", "indices", "_slot"):
+            assert np.array_equal(getattr(fast, name), getattr(plain, name)), name
+            assert getattr(fast, name).dtype == getattr(plain, name).dtype, name
