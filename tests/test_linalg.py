@@ -152,3 +152,27 @@ def test_large_orderings_are_cached_on_disk_and_recomputed_when_damaged(tmp_path
     monkeypatch.setenv("NRIC_CACHE_DIR", "off")
     assert linalg.order_cache_dir() is None
     np.testing.assert_array_equal(nested_dissection_order(A), first)
+
+
+def test_kkt_ordering_of_few_shapes_keeps_each_unknowns_copies_together():
+    """A KKT matrix of at most three shapes (above the size where METIS orders every unknown) is ordered by one
+    shape's graph, each unknown with its copies in the other shapes; more shapes get METIS on the whole graph."""
+    pytest.importorskip("pymetis")
+    pytest.importorskip("cvxopt")
+    from types import SimpleNamespace
+
+    from nric.linalg import SPDSolver
+    from nric.optim.sqp import _FULL_ORDERING_SIZE, analyse_kkt
+
+    shape = _laplacian_2d(85)
+    nf = shape.shape[0]
+    for n_shapes, together in ((3, True), (5, False)):
+        chain = sp.diags([np.ones(n_shapes - 1), 2 * np.ones(n_shapes), np.ones(n_shapes - 1)], [-1, 0, 1])
+        H = sp.kron(chain, shape, format="csr") + sp.identity(n_shapes * nf)
+        assert H.shape[0] >= _FULL_ORDERING_SIZE
+        problem = SimpleNamespace(n_free=nf, dof_groups=np.arange(n_shapes * nf))
+        spd = analyse_kkt(problem, H, None, None, SPDSolver("cvxopt"), analyse=False)
+        perm = spd.ordering
+        np.testing.assert_array_equal(np.sort(perm), np.arange(n_shapes * nf))
+        grouped = bool(np.all(np.diff((perm % nf).reshape(-1, n_shapes), axis=1) == 0))
+        assert grouped == together

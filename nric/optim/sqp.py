@@ -139,6 +139,7 @@ _EPS = np.finfo(np.float64).eps
 _STALL_WINDOW = 8  # iterations without progress (beyond rounding) before the iteration counts as stalled
 _MAX_RECOVERY = 3  # larger shifts tried after a failed line search before other remedies
 _FULL_ORDERING_SIZE = 20000  # unknowns from which METIS orders every unknown rather than groups of them
+_TIME_GROUPED_SHAPES = 3  # free shapes up to which such a KKT matrix is ordered by one shape's graph (analyse_kkt)
 _WATCHDOG = 4  # full Newton steps allowed before the merit must have fallen below the saved point
 
 
@@ -523,6 +524,15 @@ def analyse_kkt(problem, H, HC, J, spd: SPDSolver, analyse: bool = True) -> SPDS
     # cheaper to compute; on the full graph it gives the factor with less fill, which pays from about 2e4
     # unknowns on (finger K = 8: 95 -> 65 s; plate121 K = 14: 0.88 -> 1.12 s).
     groups = getattr(problem, "dof_groups", None) if H.shape[0] < _FULL_ORDERING_SIZE else None
+    per_shape = int(getattr(problem, "n_free", 0) or 0)
+    n_shapes = H.shape[0] // per_shape if per_shape and H.shape[0] % per_shape == 0 else 0
+    if H.shape[0] >= _FULL_ORDERING_SIZE and 2 <= n_shapes <= _TIME_GROUPED_SHAPES:
+        # Few shapes: METIS on one shape's graph, each unknown with its copies in the other shapes (its
+        # separators cut through every shape anyway). Finger K = 4 / 3: ordering 0.78 -> 0.15 s / 0.37 -> 0.14
+        # s, factor entries 15.5M -> 16.8M / 7.3M -> 7.5M, numeric factorisation 0.246 -> 0.240 s / 0.083 ->
+        # 0.085 s; the 2562-vertex sphere K = 4: 0.83 -> 0.23 s, 27.9M -> 28.5M, 0.593 -> 0.594 s. From 13
+        # shapes on it fills more than it saves (plate4SD K = 14: 91.7M -> 122.5M, 3.7 -> 4.6 s a factorisation).
+        groups = np.tile(np.arange(per_shape), n_shapes)
     pattern = system.pattern(H, HC, J)
     spd.ordering = nested_dissection_order(pattern, groups)
     spd.expect_pattern(pattern)
