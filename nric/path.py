@@ -310,8 +310,9 @@ def _block_pattern_assembler(kinds, nf, n):
     for t, (a, b, _, _) in enumerate(kinds):
         for block in zip(a.tolist(), b.tolist()):  # loop over pairs (time): a few per shape
             blocks.setdefault(block, set()).add(t)
+    blocks = {block: frozenset(members) for block, members in blocks.items()}
     unions = {}
-    for members in {frozenset(m) for m in blocks.values()}:
+    for members in set(blocks.values()):
         keys = np.unique(np.concatenate([local[t][0] for t in members]))
         row_counts = np.bincount(keys // nf, minlength=nf)
         in_row = np.arange(len(keys)) - np.repeat(np.cumsum(row_counts) - row_counts, row_counts)
@@ -322,14 +323,14 @@ def _block_pattern_assembler(kinds, nf, n):
     n_rows = n // nf if nf else 0
     counts = np.zeros((n_rows, nf), np.int64)
     for a, b in order:
-        counts[a] += unions[frozenset(blocks[(a, b)])][1]
+        counts[a] += unions[blocks[(a, b)]][1]
     indptr = np.concatenate([[0], np.cumsum(counts.reshape(-1))])
     offsets = np.empty((len(order), nf), np.int64)  # where each block's part of its rows starts
     filled = indptr[:-1].reshape(n_rows, nf).copy()
     nnz = int(indptr[-1])
     indices = np.empty(nnz, np.int64)
     for i, (a, b) in enumerate(order):  # loop over blocks (a few per shape)
-        keys, row_counts, in_row, _ = unions[frozenset(blocks[(a, b)])]
+        keys, row_counts, in_row, _ = unions[blocks[(a, b)]]
         offsets[i] = filled[a]
         indices[offsets[i][keys // nf] + in_row] = b * nf + keys % nf
         filled[a] += row_counts
@@ -339,7 +340,7 @@ def _block_pattern_assembler(kinds, nf, n):
             continue
         ids = np.fromiter((block_id[block] for block in zip(a.tolist(), b.tolist())), np.int64, len(a))
         # A kind's blocks can belong to different unions (a path's first and last shapes): a union, its positions
-        members = [frozenset(blocks[order[i]]) for i in ids]
+        members = [blocks[order[i]] for i in ids]
         q_of = {m: unions[m][3][t][local[t][1]] for m in set(members)}
         slots.append((offsets[ids][:, rows] + np.stack([q_of[m] for m in members])).reshape(-1))
     slot = np.concatenate(slots) if slots else np.zeros(0, np.int64)
