@@ -109,6 +109,8 @@ class InterpolationResult:
             "max_integrability_violation": float(self.max_integrability_violation),
             "iterations": int(self.iterations),
             "n_factorizations": int(self.n_factorizations),
+            # iterations that reused the factorisation of the one before (kkt_newton's chord steps)
+            "n_chord_steps": int(getattr(getattr(self.solver_result, "stats", None), "n_chord_steps", 0)),
             "wall_time_s": {k: float(v) for k, v in self.wall_time_s.items()},
             "success": bool(self.success),
             "message": self.message,

@@ -49,7 +49,8 @@ def test_plate121_matches_reference_energy(plate121, solver):
     E, w = path_energy(res.vertices, Topology.from_faces(F))
     assert E == pytest.approx(res.path_energy, rel=1e-12)
     np.testing.assert_allclose(w, res.step_energies, rtol=1e-12)
-    assert res.n_factorizations >= res.iterations >= 1
+    # every iteration factorises, or reuses the factorisation before it (a chord step of kkt_newton)
+    assert res.n_factorizations + res.report()["n_chord_steps"] >= res.iterations >= 1
 
 
 def test_plate121_solvers_agree_from_every_start(plate121):

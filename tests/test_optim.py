@@ -566,8 +566,11 @@ def test_kkt_newton_reaches_the_known_solution_and_multipliers():
     assert result.nit <= 8 and result.stats.max_shift == 0.0
     history = result.stats.history
     assert [h["iteration"] for h in history] == list(range(len(history)))
-    # Quadratic convergence at the end: the violation at least squares (up to a constant).
-    v = [h["violation"] for h in history if h["violation"] > 0]
+    # Quadratic convergence of the Newton steps at the end (chord steps off, which converge linearly, at a rate
+    # of their factor's distance to the solution): the violation at least squares (up to a constant).
+    newton = kkt_newton(problem, x0, chord_steps=False)
+    assert newton.success and newton.stats.n_chord_steps == 0
+    v = [h["violation"] for h in newton.stats.history if h["violation"] > 0]
     assert v[-1] <= 10 * v[-2] ** 2 or v[-1] <= 1e-14
 
 
@@ -708,3 +711,74 @@ def test_kkt_newton_start_multipliers():
         kkt_newton(problem, x0, lam0="ones")
     with pytest.raises(NRICError, match=r"lam0 must have shape \(m,\) = \(5,\)"):
         kkt_newton(problem, x0, lam0=np.zeros(4))
+
+
+def _rolled_grid_path(n_steps=3):
+    """A small NRIC path problem (a rolled grid twisted) and its linear-blend start."""
+    from nric import shapes
+    from nric.coords import to_nric
+    from nric.geodesic import start_path
+    from nric.space import ShapeSpace
+
+    V, F = shapes.grid(6, 5)
+    A, B = shapes.roll(V, 0.05), shapes.twist(shapes.roll(V, 0.5), 0.8, axis=0)
+    space = ShapeSpace(F, n_vertices=len(A))
+    zA, zB = to_nric(A, space.topo), to_nric(B, space.topo)
+    problem = space.path_problem(zA, zB, n_steps, bending_weight=0.01)
+    return problem, problem.x_from_path(start_path(zA, zB, n_steps, "linear"))
+
+
+def _kkt_error(problem, res):
+    """``(max |c|, max |grad L|)`` at a result's point and multipliers, evaluated afresh."""
+    _, g = problem.objective(res.x, 1)
+    c, J = problem.constraints(res.x, 1)
+    return float(np.abs(c).max()), float(np.abs(g - J.T @ res.lam).max())
+
+
+def test_chord_steps_reuse_the_factor_and_reach_the_same_solution():
+    problem, x0 = _rolled_grid_path()
+    newton = kkt_newton(problem, x0, chord_steps=False, warn=False)
+    chord = kkt_newton(problem, x0, warn=False)
+    assert newton.success and chord.success
+    assert newton.stats.n_chord_steps == 0 and chord.stats.n_chord_steps >= 1
+    assert chord.stats.n_factorizations < newton.stats.n_factorizations
+    # every iteration either factorised or reused the factor before it
+    assert chord.stats.n_factorizations + chord.stats.n_chord_steps >= chord.stats.n_iterations
+    # the same tolerances, met at the returned point (evaluated afresh), and the same solution
+    f0, g0 = problem.objective(x0, 1)
+    scale = max(float(np.abs(g0).max()), abs(f0) / float(np.abs(x0).max()))
+    viol, opt = _kkt_error(problem, chord)
+    assert viol <= 1e-11 and opt <= 1e-8 * scale
+    assert abs(chord.fun - newton.fun) <= 1e-12 * abs(newton.fun)
+    assert np.abs(chord.x - newton.x).max() <= 1e-8 * np.abs(newton.x).max()
+
+
+def test_a_weak_chord_step_is_dropped_for_a_newton_step(monkeypatch):
+    """Chord steps tried after every decrease: those that do not cut both residuals fivefold are not taken, and the
+    solve still ends at the solution (the multiplier projector back at the current point's J each time)."""
+    import nric.optim.sqp as sqp
+
+    problem, x0 = _rolled_grid_path()
+    reference = kkt_newton(problem, x0, chord_steps=False, warn=False)
+    evaluations, dropped, taken = [0], [], []
+    original_step, original_evaluate = sqp._KKTNewton.chord_step, sqp._evaluate
+
+    def counting_evaluate(*args, **kwargs):
+        evaluations[0] += 1
+        return original_evaluate(*args, **kwargs)
+
+    def counting_step(self):
+        before = evaluations[0]
+        done = original_step(self)
+        (taken if done else dropped).append(evaluations[0] > before)
+        return done
+
+    monkeypatch.setattr(sqp, "_CHORD_TRY", 1.0)
+    monkeypatch.setattr(sqp, "_evaluate", counting_evaluate)
+    monkeypatch.setattr(sqp._KKTNewton, "chord_step", counting_step)
+    res = kkt_newton(problem, x0, warn=False)
+    assert res.success
+    assert any(dropped) and taken  # chord points evaluated and dropped, and chord steps taken
+    assert res.stats.n_chord_steps == len(taken)
+    assert abs(res.fun - reference.fun) <= 1e-12 * abs(reference.fun)
+    assert np.abs(res.x - reference.x).max() <= 1e-8 * np.abs(reference.x).max()

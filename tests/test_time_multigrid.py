@@ -243,7 +243,8 @@ def test_multigrid_interpolation_matches_direct(name):
 def test_multigrid_steps_are_newton_steps(name):
     """With the direct factor's penalty the inexact (PCG) steps converge like the exact ones: at most one Newton
     step more. The multigrid's own, 100 times larger penalty takes other (equally valid) steps to the same
-    solution."""
+    solution. (Newton steps against Newton steps: the direct solve without its chord steps, which the multigrid
+    does not take.)"""
     from nric.geodesic import start_path
     from nric.optim.sqp import DEFAULT_RHO_RATIO
 
@@ -252,7 +253,7 @@ def test_multigrid_steps_are_newton_steps(name):
     zA, zB = to_nric(A, space.topo), to_nric(B, space.topo)
     problem = space.path_problem(zA, zB, 8, bending_weight=space.resolve_weight(A, B, None, None)["bending_weight"])
     x0 = problem.x_from_path(start_path(zA, zB, 8, "linear"))
-    direct = space.kkt_newton(problem, x0, warn=False)
+    direct = space.kkt_newton(problem, x0, warn=False, chord_steps=False)
     same_rho = kkt_newton(problem, x0, spd=TimeMultigridSolver.for_problem(problem), rho_ratio=DEFAULT_RHO_RATIO,
                           warn=False)
     own_rho = kkt_newton(problem, x0, spd=TimeMultigridSolver.for_problem(problem), warn=False)

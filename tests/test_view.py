@@ -169,11 +169,11 @@ def test_step_energies_on_the_surface_add_up_to_the_reports_step_energies():
     area = 0.5 * np.linalg.norm(np.cross(P[..., 1, :] - P[..., 0, :], P[..., 2, :] - P[..., 0, :]), axis=-1)
     assert np.all(density[0] == 0) and np.all(bending[0] == 0)
     report = result.report()
-    # The report's energies are of the solver's NRIC, the painted ones of the frames reconstructed from it. The
-    # reconstruction is exact to rounding (max |G| ~ 1e-15 here), so lengths and angles agree to ~1e-14
-    # relative; step energies are sums of squared strains of ~1e-2, which turns that into up to ~2e-12
-    # relative (measured: 2e-16 here, ~1e-13 on other meshes). 1e-11 leaves a factor 5 on the estimate.
-    assert report["max_integrability_violation"] < 1e-14
+    # The report's energies are of the solver's NRIC, the painted ones of the frames reconstructed from it; they
+    # agree as far as that NRIC is integrable: max |G| is within the solver's tolerance 1e-11 (3e-13 here, the
+    # last steps being chord steps; about 1e-15 after a Newton step). The step energies, sums of squared strains
+    # of ~1e-2, measured to agree to 2e-16 here and ~1e-13 on other meshes: rtol 1e-11 is what is checked.
+    assert report["max_integrability_violation"] <= 1e-11
     assert np.allclose((density[1:] * area).sum(1), report["step_energies_membrane"], rtol=1e-11, atol=0)
     assert np.allclose(bending[1:].sum(1), report["step_energies_bending"], rtol=1e-11, atol=0)
     assert np.all(bending[:, topo.boundary_edges] == 0) and z.shape[0] == 4

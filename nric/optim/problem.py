@@ -42,6 +42,7 @@ class SolverStats:
     history: list = field(default_factory=list)
     spd_backend: str | None = None  # the factorisation backend the solve used ("cvxopt", "superlu", ...)
     n_krylov_iterations: int = 0  # PCG iterations of an iterative KKT solver (nric.time_multigrid), else 0
+    n_chord_steps: int = 0  # iterations that reused the previous iteration's factorisation (kkt_newton)
 
 
 @dataclass

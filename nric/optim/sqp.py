@@ -74,6 +74,7 @@ def kkt_newton(
     callback=None,
     warn: bool = True,
     spd: SPDSolver | None = None,
+    chord_steps: bool = True,
 ) -> SolverResult:
     """Solve ``min f(x) s.t. c(x) = 0`` by Newton steps on the KKT system (see the module docstring).
 
@@ -111,6 +112,10 @@ def kkt_newton(
         The factorisation of the KKT matrices to use (instead of a new one of ``spd_backend``): one prepared by
         :func:`analyse_kkt` for this problem's pattern keeps its ordering and symbolic analysis, so a solve
         with it skips them. Its factorisation counter restarts at 0. One solve at a time per solver.
+    chord_steps : bool
+        In the fast local regime, try a step with the previous iteration's factor before a new factorisation
+        (kept only if it cuts both KKT residuals fivefold; ``stats.n_chord_steps`` counts them; default). False:
+        every iteration factorises (a direct factor only: an iterative solver never reuses one).
 
     Returns
     -------
@@ -121,7 +126,7 @@ def kkt_newton(
         are bugs and propagate; :class:`nric.errors.NRICInternalError` says that an invariant of the solver broke.
     """
     s = _KKTNewton(problem, x0, lam0, tol_constraint, tol_optimality, max_iter, max_factorizations, max_time,
-                   rho_ratio, max_shift_tries, spd_backend, spd, callback)  # the solve's options and state
+                   rho_ratio, max_shift_tries, spd_backend, spd, callback, chord_steps)  # options and state
     s.run()
     if s.settle(fallback):
         return _hand_over(problem, s.x, s.lam, s.stuck, s.stats, s.spd, s.projector, s.t_start, tol_constraint,
@@ -141,6 +146,10 @@ _MAX_RECOVERY = 3  # larger shifts tried after a failed line search before other
 _FULL_ORDERING_SIZE = 20000  # unknowns from which METIS orders every unknown rather than groups of them
 _TIME_GROUPED_SHAPES = 3  # free shapes up to which such a KKT matrix is ordered by one shape's graph (analyse_kkt)
 _WATCHDOG = 4  # full Newton steps allowed before the merit must have fallen below the saved point
+# Chord steps (_KKTNewton.chord_step): tried where the Newton step before cut the KKT residuals by _CHORD_TRY or
+# more, taken (and followed by another) where the chord step itself cut them by _CHORD_KEEP or more.
+_CHORD_TRY = 0.05
+_CHORD_KEEP = 0.2
 
 
 class _KKTNewton:
@@ -149,8 +158,9 @@ class _KKTNewton:
     of an iteration as methods. :meth:`run` iterates; :func:`kkt_newton` reports (or hands over) the outcome."""
 
     def __init__(self, problem, x0, lam0, tol_constraint, tol_optimality, max_iter, max_factorizations, max_time,
-                 rho_ratio, max_shift_tries, spd_backend, spd, callback):
+                 rho_ratio, max_shift_tries, spd_backend, spd, callback, chord_steps=True):
         self.problem, self.callback = problem, callback
+        self.chord_steps = bool(chord_steps)
         self.tol_constraint, self.tol_optimality = tol_constraint, tol_optimality
         self.max_iter, self.max_time = max_iter, max_time
         self.max_shift_tries = max_shift_tries
@@ -185,7 +195,11 @@ class _KKTNewton:
         self.capped = False  # the factorisation cap ended an iteration
         self.success, self.message, self.stuck = False, f"no convergence within {max_iter} iterations", None
         self.viol = self.opt = None  # the KKT residuals of the current iterate
+        self.errors = None  # their ratios to the tolerances, (constraints, optimality): <= 1 converged
         self.lam_new = None  # the multipliers of the step taken (of the last KKT solve, the restoration, ...)
+        # (factor, J, rho, KKT errors before the last step, contraction asked of it) for a chord step
+        self.chord = None
+        self.last_step = None  # (factor, rho, attempt) of the last KKT solve of newton_attempts
 
     def _start_point(self):
         """``f, g, H, c, J`` at the start point (checked finite) and the multiplier projector for its ``J``."""
@@ -224,6 +238,10 @@ class _KKTNewton:
             self.lam = np.array(lam0, dtype=np.float64)
             if self.lam.shape != (m,):
                 raise NRICError(f"kkt_newton: lam0 must have shape (m,) = ({m},), got {np.shape(lam0)}")
+
+    def kkt_errors(self, viol, opt):
+        """``(max |c|, max |grad L|)`` relative to their tolerances."""
+        return viol / self.tol_constraint, opt / (self.tol_optimality * self.scale)
 
     def factorizations(self):  # of the KKT matrix: what the cap limits and the result reports
         return self.spd.n_factorizations
@@ -266,7 +284,8 @@ class _KKTNewton:
                               "time": time.perf_counter() - self.t_start})
         if self.callback is not None:
             self.callback(it, self.x, stats.history[-1])
-        error = max(viol / self.tol_constraint, opt / (self.tol_optimality * self.scale))
+        self.errors = self.kkt_errors(viol, opt)
+        error = max(self.errors)
         if self.best is None or error < self.best[0]:
             self.best = (error, self.x, self.f, g, c, J, lam, viol, opt)
         if error <= 1.0:
@@ -309,6 +328,9 @@ class _KKTNewton:
         """One Newton iteration from the current iterate: True where the solve stops there (``message`` or
         ``stuck`` says why)."""
         m = self.m
+        if self.chord is not None:
+            if self.chord_step():
+                return False
         HC, Jm = self.prepare_system()
         accepted, newton, factor = self.newton_attempts(HC, Jm)
         accepted = self.maybe_watch(accepted, newton)
@@ -328,8 +350,14 @@ class _KKTNewton:
                 self.stuck = f"line search failed at iteration {it} (no decrease of the l1 merit function)"
             return True
         x_new, alpha = accepted
-        # This step's constraint Hessian and factor are done with: gone before the new point's derivatives are
-        # made (the time multigrid's fine blocks and HC: 0.3 GB of the 5186-vertex limb's K = 16 peak).
+        # The factor of a full Newton step (the first attempt's, shifted or not) may serve a chord step from the
+        # new point (chord_step decides); a direct factor only: the time multigrid's blocks are let go, as is
+        # this step's constraint Hessian, before the new point's derivatives are made (the multigrid's fine
+        # blocks and HC: 0.3 GB of the 5186-vertex limb's K = 16 peak).
+        if (m and self.chord_steps and alpha == 1.0 and self.watch is None and self.last_step is not None
+                and self.last_step[2] == 0 and self.last_step[0] is factor and not hasattr(factor, "tol")):
+            self.chord = (factor, self.J, self.last_step[1], self.errors, _CHORD_TRY)
+        self.last_step = None
         del HC, factor
         state = _evaluate(self.problem, x_new, m, self.stats, self.projector)
         if self.watch is not None:
@@ -395,6 +423,7 @@ class _KKTNewton:
                 factor = None
                 continue
             self.lam_new = lam_new
+            self.last_step = (factor, rho, attempt)
             # l1 merit: penalty above the multipliers' size makes dx a descent direction.
             lam_size = float(np.abs(projector.project(J, lam_new)).max(initial=0.0)) if m else 0.0
             self.nu = nu = max(self.nu, 1.1 * lam_size + 1e-8)
@@ -409,6 +438,51 @@ class _KKTNewton:
             if self.factorizations() >= self.max_factorizations:
                 break
         return accepted, newton, factor
+
+    def chord_step(self):
+        """A chord step: the Newton step's KKT system solved with the factor of the previous step, at the
+        current point's residuals. True where it was taken.
+
+        Tried where the Newton step that made the factor cut both KKT residuals by ``_CHORD_TRY`` or more (see
+        :func:`_contraction`), and after every chord step taken: the iteration is in Newton's fast local
+        regime, and the KKT matrix barely moved along the step. A chord step contracts the residuals by about
+        the distance from the factor's point to the solution, so in the endgame it gains nearly what a Newton
+        step would, for a few solves with a factor at hand: no constraint Hessian, no assembly, no
+        factorisation (plate121 K = 14: 3 factorisations instead of 5). The system is the previous one's
+        throughout (``M`` and ``J`` of its point), with the current point's gradient of the Lagrangian and
+        constraints on the right. The step is taken only if both KKT residuals at its end, evaluated exactly,
+        are at most ``_CHORD_KEEP`` times the current ones (the convergence test does not change); otherwise
+        the chord point is dropped and a Newton step follows from the current point.
+        """
+        factor, J_old, rho, errors_before, threshold = self.chord
+        self.chord = None
+        if not _contraction(self.errors, errors_before) <= threshold:
+            return False
+        m, x, g, c, J, lam, stats = self.m, self.x, self.g, self.c, self.J, self.lam, self.stats
+        # _solve_kkt's right-hand side is g - J^T lam with its J: with the old J in the matrix, the current
+        # gradient of the Lagrangian is put in as g - J^T lam + J_old^T lam.
+        grad_L = g - J.T @ lam
+        rtol = min(1e-3, max(self.viol, self.opt / self.scale) ** 2.0)
+        dx, lam_new = _solve_kkt(factor, J_old, rho, grad_L + J_old.T @ lam, c, lam, stats=stats, rtol=rtol,
+                                 residual_floor=0.1 * self.tol_constraint, anchor=self.projector.project(J, lam))
+        saved = (self.projector.factor,)
+        state = _evaluate(self.problem, x + dx, m, stats, self.projector)
+        if not np.isfinite(state[1]):
+            self.projector.factor, = saved
+            return False
+        if not _contraction(self.kkt_errors(*_kkt_residuals(state, m, lam_new)), self.errors) <= _CHORD_KEEP:
+            # A weak chord step (seen: 0.7 of the error left, where Newton from the same point left 1e-3; or
+            # the constraints down 16-fold and the optimality up, after which Newton took a step more) is not
+            # taken: the Newton step from the current point is worth more than the evaluation saved.
+            self.projector.factor, = saved  # back to the current point's J
+            return False
+        self.lam_new = lam_new
+        self.take(state, 1.0)
+        self.stats.n_chord_steps += 1
+        # The next chord step with this factor: its contraction stays about this one's (the factor's point is
+        # as far from the solution), so it is tried if this one was kept.
+        self.chord = (factor, J_old, rho, self.errors, _CHORD_KEEP)
+        return True
 
     def maybe_watch(self, accepted, newton):
         """Start the watchdog where the merit rejected or cut the Newton step (see below); the step to take."""
@@ -539,6 +613,13 @@ def analyse_kkt(problem, H, HC, J, spd: SPDSolver, analyse: bool = True) -> SPDS
     if analyse:
         spd.analyse()
     return spd
+
+
+def _contraction(errors, errors_before) -> float:
+    """How much a step cut the KKT residuals (each relative to its tolerance): the largest ratio of a residual
+    after to before, over those still above their tolerance (0 where none is), a residual below its tolerance
+    before counting as at it. Both residuals must fall: the larger one alone can fall while the other grows."""
+    return max((a / max(b, 1.0) for a, b in zip(errors, errors_before) if a > 1.0), default=0.0)
 
 
 def _kkt_residuals(state, m, lam):
