@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 from .memory import MemoryBudgetError, process_budget_bytes, process_memory_bytes
 
-__all__ = ["LinearSolverPlan", "plan_linear_solver", "confirm_direct", "structure_entries"]
+__all__ = ["LinearSolverPlan", "plan_linear_solver", "confirm_direct", "structure_entries", "direct_is_certain"]
 
 WHOLE_PATH_FILL = (1.3, 1.8)  # factor entries ~ 1.3 * (one shape's factor entries) * (K - 1)^1.8
 # auto: multigrid once the whole-path factor is this many times theirs (the model makes the ratio a function of K:
@@ -81,6 +81,42 @@ def structure_entries(H, HC, J) -> int:
     """Stored entries of the Hessian, constraint-Hessian and Jacobian structures (``HC``, ``J`` None without
     constraints): what the memory of a solve beyond its factors is counted in."""
     return H.nnz + (HC.nnz if HC is not None else 0) + (J.nnz if J is not None else 0)
+
+
+# How far the structure-only model of the whole-path factor may err, as a factor: one shape's factor entries per
+# pattern entry are 3.3 by the model, measured 3.8 (the 2562-vertex sphere), 3.1 (the 5186-vertex limb); the
+# whole-path fill 1.3 (K - 1)^1.8 of them, measured 0.78 x that on the sphere at K = 4.
+MODEL_MARGIN = 1.5
+
+
+def direct_is_certain(problem, structures) -> "LinearSolverPlan | None":
+    """The "auto" plan without sizing the multigrid, where its sizes cannot change the choice; else None.
+
+    :func:`plan_linear_solver`'s rule compares the two solvers' factors by a ratio that depends on ``K`` alone (the
+    whole-path model over the V-cycle's block count) and the whole-path factor with thresholds: none at ratios up
+    to ``DIRECT_TO_MULTIGRID_RATIO_LARGE``, ``DIRECT_LARGE_BYTES`` up to ``DIRECT_TO_MULTIGRID_RATIO``,
+    ``DIRECT_SMALL_BYTES`` beyond. Direct, then, where the structure-only model of the whole-path factor is below
+    ``DIRECT_SMALL_BYTES`` (a small problem: as before this rule), or where the ratio is at most
+    ``DIRECT_TO_MULTIGRID_RATIO`` and the model times ``MODEL_MARGIN`` is below ``DIRECT_LARGE_BYTES`` with a
+    predicted peak within the default budget: the rule says direct there whatever the per-shape analysis finds."""
+    from .time_multigrid import time_grids
+
+    nb = len(problem.free_shapes)
+    entries = structure_entries(*structures)
+    c, a = WHOLE_PATH_FILL
+    factor = 8 * _MODEL_FILL_PER_ENTRY * (entries / nb) * c * nb ** a
+    n_blocks = sum(K - 1 for K in time_grids(nb + 1))
+    ratio = c * nb ** a / max(n_blocks, nb + 1)
+    size = f"whole-path factor about {factor / 1e9:.2f} GB by the model"
+    if factor < DIRECT_SMALL_BYTES:
+        return LinearSolverPlan("direct", f"auto: small problem ({size}): direct", 0)
+    if ratio > DIRECT_TO_MULTIGRID_RATIO or MODEL_MARGIN * factor >= DIRECT_LARGE_BYTES:
+        return None
+    peak = process_memory_bytes() + BYTES_PER_ENTRY * entries + FACTOR_OVERHEAD * MODEL_MARGIN * factor
+    if peak > process_budget_bytes(None):
+        return None
+    return LinearSolverPlan("direct", f"auto: {size}, {ratio:.1f} x the per-shape factors and below "
+                            f"{_gb(DIRECT_LARGE_BYTES)} with a margin: direct", 0)
 
 
 def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memory=None,

@@ -765,24 +765,26 @@ def _choose_linear_solver(requested, problem, backend="auto", max_memory=None):
     """The :class:`nric.linear_plan.LinearSolverPlan` of the KKT-Newton path solve: "direct" (the whole-path
     Cholesky factor) or "multigrid" (PCG with the V-cycle in time, :mod:`nric.time_multigrid`).
 
-    A small problem under "auto" without a budget is not sized (that would cost a per-shape ordering and
-    analysis, 0.2 s on the finger, on solves that take a fraction of a second): its whole-path factor, by the
-    model of :mod:`nric.linear_plan` from the structure alone, is far below every threshold."""
-    from .linear_plan import (DIRECT_SMALL_BYTES, WHOLE_PATH_FILL, LinearSolverPlan, plan_linear_solver,
-                              structure_entries)
+    Under "auto" without a budget the multigrid is not sized (a per-shape ordering and analysis and the block
+    maps: 0.2 s on the finger, 0.75 s on the 2562-vertex sphere, for solves of seconds) where no size it could
+    have changes the choice: the whole-path factor by the model of :mod:`nric.linear_plan` from the structure
+    alone, with a margin for that model's error, is below the threshold that matters at this K (see
+    :func:`nric.linear_plan.direct_is_certain`), and its predicted peak fits the default budget. The direct
+    solver's own analysis then checks its exact factor against the budget (:func:`nric.linear_plan.confirm_direct`)."""
+    from .linear_plan import direct_is_certain, plan_linear_solver
 
     nb = len(problem.free_shapes)
     if nb < 1:
+        from .linear_plan import LinearSolverPlan
+
         return LinearSolverPlan("direct", "no inner shapes (multigrid needs them)" if requested == "multigrid"
                                 else "no inner shapes", 0)
     structures = None
     if requested == "auto" and max_memory is None:
         structures = problem.structure_matrices()
-        per_shape = structure_entries(*structures) / nb
-        model = 8 * 3.3 * per_shape * WHOLE_PATH_FILL[0] * nb ** WHOLE_PATH_FILL[1]
-        if model < DIRECT_SMALL_BYTES:
-            return LinearSolverPlan("direct", f"auto: small problem (whole-path factor about {model / 1e9:.2f} GB "
-                                    "by the model): direct", 0)
+        plan = direct_is_certain(problem, structures)
+        if plan is not None:
+            return plan
     return plan_linear_solver(problem, requested, backend, max_memory, structures=structures)
 
 

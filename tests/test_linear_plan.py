@@ -208,3 +208,30 @@ def test_cli_max_memory_too_small_ends_at_once_with_one_line(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "nric_cli", "interpolate", str(a), str(b), "-K", "6", "-o",
                           str(out), "--max-memory", "-1"], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert bad.returncode == 2 and "--max-memory must be a positive number of GB" in bad.stderr
+
+
+@needs_cvxopt
+def test_direct_without_sizing_the_multigrid_only_where_its_size_cannot_change_the_choice(monkeypatch):
+    """Under "auto" the multigrid is sized only where a size it could have changes the choice: on a 2562-vertex
+    closed surface at K = 4 (the whole-path factor about 0.26 GB by the model, between the small threshold and
+    the large one at that K) the full plan says direct as well; at K = 8, where the per-shape factors decide,
+    and where the default budget is too small for the model's peak, the plan is made in full."""
+    from nric import shapes
+
+    V, F = shapes.icosphere(4)
+    B = shapes.twist(shapes.bend(V, 0.8), 0.6)
+    space = ShapeSpace(F, n_vertices=len(V))
+    zA, zB = to_nric(V, space.topo), to_nric(B, space.topo)
+    problem = space.path_problem(zA, zB, 4, bending_weight=1e-3)
+    structures = problem.structure_matrices()
+    quick = linear_plan.direct_is_certain(problem, structures)
+    assert quick is not None and quick.choice == "direct" and "with a margin" in quick.reason
+    assert linear_plan.plan_linear_solver(problem, "auto", structures=structures).choice == "direct"
+    longer = space.path_problem(zA, zB, 8, bending_weight=1e-3)
+    assert linear_plan.direct_is_certain(longer, longer.structure_matrices()) is None
+    monkeypatch.setattr(linear_plan, "process_budget_bytes", lambda max_memory=None: process_memory_bytes() + 10**8)
+    assert linear_plan.direct_is_certain(problem, structures) is None
+    # a small problem stays direct without sizing, as before
+    plate, _, _ = _plate_problem(4)
+    small = linear_plan.direct_is_certain(plate, plate.structure_matrices())
+    assert small is not None and small.reason.startswith("auto: small problem")
