@@ -334,6 +334,7 @@ class _KKTNewton:
         HC, Jm = self.prepare_system()
         accepted, newton, factor = self.newton_attempts(HC, Jm)
         accepted = self.maybe_watch(accepted, newton)
+        by_newton = accepted is not None  # a step of the KKT solve (not of the restoration below)
         self.watchdog_pause = max(self.watchdog_pause - 1, 0)
         if accepted is None and m and self.viol > self.tol_constraint:
             accepted = _restoration_step(self.problem, self.x, self.f, self.c, self.J, self.projector, self.noise,
@@ -354,7 +355,7 @@ class _KKTNewton:
         # new point (chord_step decides); a direct factor only: the time multigrid's blocks are let go, as is
         # this step's constraint Hessian, before the new point's derivatives are made (the multigrid's fine
         # blocks and HC: 0.3 GB of the 5186-vertex limb's K = 16 peak).
-        if (m and self.chord_steps and alpha == 1.0 and self.watch is None and self.last_step is not None
+        if (m and self.chord_steps and by_newton and alpha == 1.0 and self.watch is None and self.last_step is not None
                 and self.last_step[2] == 0 and self.last_step[0] is factor and not hasattr(factor, "tol")):
             self.chord = (factor, self.J, self.last_step[1], self.errors, _CHORD_TRY)
         self.last_step = None
@@ -465,16 +466,16 @@ class _KKTNewton:
         rtol = min(1e-3, max(self.viol, self.opt / self.scale) ** 2.0)
         dx, lam_new = _solve_kkt(factor, J_old, rho, grad_L + J_old.T @ lam, c, lam, stats=stats, rtol=rtol,
                                  residual_floor=0.1 * self.tol_constraint, anchor=self.projector.project(J, lam))
-        saved = (self.projector.factor,)
+        current_projection = self.projector.factor  # of the current J: _evaluate replaces it
         state = _evaluate(self.problem, x + dx, m, stats, self.projector)
         if not np.isfinite(state[1]):
-            self.projector.factor, = saved
+            self.projector.factor = current_projection
             return False
         if not _contraction(self.kkt_errors(*_kkt_residuals(state, m, lam_new)), self.errors) <= _CHORD_KEEP:
             # A weak chord step (seen: 0.7 of the error left, where Newton from the same point left 1e-3; or
             # the constraints down 16-fold and the optimality up, after which Newton took a step more) is not
             # taken: the Newton step from the current point is worth more than the evaluation saved.
-            self.projector.factor, = saved  # back to the current point's J
+            self.projector.factor = current_projection
             return False
         self.lam_new = lam_new
         self.take(state, 1.0)
