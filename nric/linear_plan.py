@@ -37,7 +37,7 @@ __all__ = ["LinearSolverPlan", "plan_linear_solver", "confirm_direct", "structur
 
 WHOLE_PATH_FILL = (1.3, 1.8)  # factor entries ~ 1.3 * (one shape's factor entries) * (K - 1)^1.8
 # auto: multigrid once the whole-path factor is this many times theirs (the model makes the ratio a function of K:
-# 2.3 at K = 4, 2.9 at K = 6, 3.3 at K = 7, 3.9 at K = 8, 5.7 at K = 14) ...
+# 2.3 at K = 4, 3.2 at K = 5, 3.9 at K = 6, 5.4 at K = 8, 7.7 at K = 14: _model_ratio) ...
 DIRECT_TO_MULTIGRID_RATIO = 3.0
 DIRECT_SMALL_BYTES = 0.25e9  # ... and more than this (small factors: the direct solve is fastest)
 # ... or, from K = 4 (the ratio 2.3), a whole-path factor over DIRECT_LARGE_BYTES: on large meshes the factor's flops
@@ -89,6 +89,17 @@ def structure_entries(H, HC, J) -> int:
 MODEL_MARGIN = 1.5
 
 
+def _model_ratio(nb: int) -> float:
+    """The whole-path factor over the multigrid's factors by the model (a function of the number of inner shapes
+    alone), counted against the fine factors and at least one coarse one: the count the thresholds were measured
+    with (paths of K <= 4 have no coarse level since, nric.time_multigrid.NO_COARSE_LEVEL_UP_TO; their choice is
+    as before)."""
+    from .time_multigrid import time_grids
+
+    c, a = WHOLE_PATH_FILL
+    return c * nb ** a / max(sum(K - 1 for K in time_grids(nb + 1)), nb + 1)
+
+
 def direct_is_certain(problem, structures) -> "LinearSolverPlan | None":
     """The "auto" plan without sizing the multigrid, where its sizes cannot change the choice; else None.
 
@@ -99,14 +110,11 @@ def direct_is_certain(problem, structures) -> "LinearSolverPlan | None":
     ``DIRECT_SMALL_BYTES`` (a small problem: as before this rule), or where the ratio is at most
     ``DIRECT_TO_MULTIGRID_RATIO`` and the model times ``MODEL_MARGIN`` is below ``DIRECT_LARGE_BYTES`` with a
     predicted peak within the default budget: the rule says direct there whatever the per-shape analysis finds."""
-    from .time_multigrid import time_grids
-
     nb = len(problem.free_shapes)
     entries = structure_entries(*structures)
     c, a = WHOLE_PATH_FILL
     factor = 8 * _MODEL_FILL_PER_ENTRY * (entries / nb) * c * nb ** a
-    n_blocks = sum(K - 1 for K in time_grids(nb + 1))
-    ratio = c * nb ** a / max(n_blocks, nb + 1)
+    ratio = _model_ratio(nb)
     size = f"whole-path factor about {factor / 1e9:.2f} GB by the model"
     if factor < DIRECT_SMALL_BYTES:
         return LinearSolverPlan("direct", f"auto: small problem ({size}): direct", 0)
@@ -164,9 +172,7 @@ def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memor
                    "; linear_solver='multigrid' (or 'auto') fits") + " (the budget: max_memory, --max-memory)")
         plan.choice, plan.reason = requested, f"asked for; {needs}"
         return plan
-    # Against the fine factors and at least one coarse one: the count the thresholds were measured with (paths of
-    # K <= 4 have no coarse level since, nric.time_multigrid.NO_COARSE_LEVEL_UP_TO; their choice is as before).
-    ratio = e_direct / (e_block * max(n_blocks, nb + 1))
+    ratio = _model_ratio(nb)
     if not fits["direct"] and not fits["multigrid"]:
         raise MemoryBudgetError(f"no linear solver fits the memory budget: {needs} (the budget: max_memory, --max-memory; "
                                 "fewer steps or a smaller mesh need less)")
