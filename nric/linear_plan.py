@@ -120,11 +120,18 @@ def direct_is_certain(problem, structures) -> "LinearSolverPlan | None":
         return LinearSolverPlan("direct", f"auto: small problem ({size}): direct", 0)
     if ratio > DIRECT_TO_MULTIGRID_RATIO or MODEL_MARGIN * factor >= DIRECT_LARGE_BYTES:
         return None
-    peak = process_memory_bytes() + BYTES_PER_ENTRY * entries + FACTOR_OVERHEAD * MODEL_MARGIN * factor
-    if peak > process_budget_bytes(None):
+    assumed_entries = MODEL_MARGIN * factor / 8
+    peak = process_memory_bytes() + BYTES_PER_ENTRY * entries + 8 * FACTOR_OVERHEAD * assumed_entries
+    budget = process_budget_bytes(None)
+    if peak > budget:
         return None
+    # The predicted peak goes with the plan, so that confirm_direct checks the exact factor against the budget
+    # (and plans in full, multigrid sized, where it does not fit).
     return LinearSolverPlan("direct", f"auto: {size}, {ratio:.1f} x the per-shape factors and below "
-                            f"{_gb(DIRECT_LARGE_BYTES)} with a margin: direct", 0)
+                            f"{_gb(DIRECT_LARGE_BYTES)} with a margin: direct", budget, {"direct": peak},
+                            {"whole_path_factor": f"model x {MODEL_MARGIN:g} (before its analysis)",
+                             "multigrid": "not sized (it could not change the choice)",
+                             "whole_path_factor_entries": int(assumed_entries), "structure_entries": int(entries)})
 
 
 def plan_linear_solver(problem, requested: str, backend: str = "auto", max_memory=None,
@@ -212,6 +219,10 @@ def confirm_direct(plan: LinearSolverPlan, spd, problem, requested: str) -> Line
     plan.basis.update(whole_path_factor="CHOLMOD symbolic analysis", whole_path_factor_entries=int(entries))
     if peak <= plan.budget_bytes:
         return plan
+    if requested == "auto" and "multigrid" not in plan.predicted_peak_bytes:
+        # A plan made without sizing the multigrid (direct_is_certain): the full one now, against the exact factor.
+        full = plan_linear_solver(problem, requested, getattr(spd, "backend", "auto"))
+        return confirm_direct(full, spd, problem, requested) if full.choice == "direct" else full
     needs = (f"direct {_gb(peak)} (from its symbolic analysis), multigrid "
              f"{_gb(plan.predicted_peak_bytes['multigrid'])}, budget {_gb(plan.budget_bytes)}")
     if requested == "auto" and plan.predicted_peak_bytes["multigrid"] <= plan.budget_bytes:

@@ -235,3 +235,30 @@ def test_direct_without_sizing_the_multigrid_only_where_its_size_cannot_change_t
     plate, _, _ = _plate_problem(4)
     small = linear_plan.direct_is_certain(plate, plate.structure_matrices())
     assert small is not None and small.reason.startswith("auto: small problem")
+
+
+@needs_cvxopt
+def test_a_plan_made_without_sizing_still_checks_the_exact_factor_against_the_budget(monkeypatch):
+    """The quick direct plan carries its predicted peak: once the direct solver's analysis gives the exact factor,
+    a budget it does not fit leads to the full plan (the multigrid sized), never to the direct solve."""
+    from nric import shapes
+
+    V, F = shapes.icosphere(4)
+    space = ShapeSpace(F, n_vertices=len(V))
+    zA, zB = to_nric(V, space.topo), to_nric(shapes.twist(shapes.bend(V, 0.8), 0.6), space.topo)
+    problem = space.path_problem(zA, zB, 4, bending_weight=1e-3)
+    plan = linear_plan.direct_is_certain(problem, problem.structure_matrices())
+    assert plan.choice == "direct" and "direct" in plan.predicted_peak_bytes
+    with space.kkt_factorization(problem) as spd:
+        fits = linear_plan.confirm_direct(plan, spd, problem, "auto")
+        assert fits.choice == "direct" and fits.basis["whole_path_factor"] == "CHOLMOD symbolic analysis"
+        # a budget between the process now and the exact direct peak
+        tight = process_memory_bytes() + (fits.predicted_peak_bytes["direct"] - process_memory_bytes()) // 2
+        plan = linear_plan.direct_is_certain(problem, problem.structure_matrices())
+        plan.budget_bytes = tight
+        monkeypatch.setattr(linear_plan, "process_budget_bytes", lambda max_memory=None: tight)
+        try:
+            outcome = linear_plan.confirm_direct(plan, spd, problem, "auto")
+        except MemoryBudgetError:
+            return  # neither fits: refused, as the full plan would
+        assert outcome.choice == "multigrid" and "multigrid" in outcome.predicted_peak_bytes
